@@ -1,0 +1,1 @@
+"""Probing half: extract layer-wise states from a VLA, train probes, sweep layers, report."""

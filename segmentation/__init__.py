@@ -1,0 +1,1 @@
+"""Segmentation half: DINOv2 decoder for affordance maps and surface normals, grasp packets."""
