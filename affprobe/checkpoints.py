@@ -30,6 +30,7 @@ def resolve_checkpoint(
     allow_download: bool = False,
     what: str = "checkpoint",
     flag: str = "--allow-download",
+    cache_dir: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Return the local folder holding ``source`` (optionally its ``subfolder``).
 
@@ -39,6 +40,7 @@ def resolve_checkpoint(
         allow_download: fetch from the hub when it is not cached locally.
         what: how to call the thing in the error message.
         flag: the CLI flag that sets ``allow_download``, named in the error.
+        cache_dir: a Hugging Face hub cache other than the default one.
 
     Example:
         >>> resolve_checkpoint("/models/qwen3-vl-2b")  # doctest: +SKIP
@@ -61,11 +63,15 @@ def resolve_checkpoint(
         try:
             root = Path(
                 snapshot_download(
-                    repo_id, allow_patterns=patterns, local_files_only=not allow_download
+                    repo_id,
+                    allow_patterns=patterns,
+                    local_files_only=not allow_download,
+                    cache_dir=cache_dir,
                 )
             )
         except Exception as err:  # LocalEntryNotFoundError, offline errors, bad ids
-            tried.append(f"Hugging Face cache {_hub_cache()} for {repo_id} ({type(err).__name__})")
+            cache = cache_dir or _hub_cache()
+            tried.append(f"Hugging Face cache {cache} for {repo_id} ({type(err).__name__})")
         else:
             found = root / subfolder if subfolder else root
             if found.is_dir() and any(found.iterdir()):
