@@ -6,6 +6,7 @@ from affprobe.cli_util import run_cli
 
 #: Modules that each add sub-commands through ``register(subparsers)``.
 COMMAND_MODULES = [
+    "prompts.cli",
 ]
 
 
