@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -36,6 +37,9 @@ def test_atomic_path_leaves_nothing_behind_on_failure(tmp_path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
     write_json(target, {"a": (1, 2)})
     assert json.loads(target.read_text()) == {"a": [1, 2]}
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
 def test_run_info_records_config_and_versions(tmp_path) -> None:

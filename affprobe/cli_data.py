@@ -1,0 +1,62 @@
+"""``segment synth`` and ``segment check-taxonomy``: thin layers over :mod:`affprobe.synth`
+and :mod:`affprobe.umd`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    synth = subparsers.add_parser(
+        "synth",
+        help="render a synthetic set in the UMD layout (with exact normals)",
+        description="Render labelled tools on a table into DIR in the UMD Part-Affordance "
+        "layout, plus exact per-pixel normals (_normals.npy). Same seed, same bytes.",
+    )
+    synth.add_argument("--out", required=True, help="output folder (must be absent or empty)")
+    synth.add_argument("--instances-per-category", type=int, default=2, metavar="N")
+    synth.add_argument("--frames-per-instance", type=int, default=3, metavar="M")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--height", type=int, default=480)
+    synth.add_argument("--width", type=int, default=640)
+    synth.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    synth.set_defaults(func=_synth)
+
+    check = subparsers.add_parser(
+        "check-taxonomy",
+        help="compare the taxonomy with the label ids in a UMD folder",
+        description="Print every difference between affprobe's category -> affordance table "
+        "and the label ids found in DIR's label maps; exit 1 if there is any.",
+    )
+    check.add_argument("--data", required=True, help="UMD folder (real or synthetic)")
+    check.add_argument("--max-frames-per-instance", type=int, default=10, metavar="K",
+                       help="label maps read per instance, evenly spaced (0: all; default 10)")
+    check.set_defaults(func=_check_taxonomy)
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from affprobe.synth import render_dataset
+
+    root = render_dataset(
+        args.out,
+        instances_per_category=args.instances_per_category,
+        frames_per_instance=args.frames_per_instance,
+        seed=args.seed,
+        height=args.height,
+        width=args.width,
+        progress=not args.no_progress,
+    )
+    print(f"wrote {root}")
+    return 0
+
+
+def _check_taxonomy(args: argparse.Namespace) -> int:
+    from affprobe.umd import check_taxonomy
+
+    limit = args.max_frames_per_instance or None
+    differences = check_taxonomy(args.data, max_frames_per_instance=limit)
+    for line in differences:
+        print(line)
+    if not differences:
+        print(f"taxonomy agrees with the label maps in {args.data}")
+    return 1 if differences else 0
