@@ -1,0 +1,192 @@
+"""The frozen DINOv2-with-registers encoder and its four patch-token taps (Sec. 4.1, Eq. 6).
+
+Registry names: ``dinov2-base`` (facebook/dinov2-with-registers-base, ViT-B/14, the paper's),
+``dinov2-small`` (ViT-S/14, the ablation) and ``tiny`` (a random 12-block DINOv2 with registers,
+hidden size 32, built deterministically into ``cache_dir()/models/dinov2-tiny`` on first use, for
+tests and demos). Anything else is a local folder or a Hugging Face id, resolved offline unless
+``allow_download``.
+
+Example:
+    >>> backbone = load_backbone("tiny")
+    >>> taps = backbone(torch.rand(1, 3, 56, 56))  # 4 maps [1, 32, 4, 4]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from affprobe.checkpoints import resolve_checkpoint
+from affprobe.io import cache_dir
+
+#: Registry names and the Hugging Face ids they stand for (``tiny`` is built locally).
+BACKBONES: dict[str, str | None] = {
+    "dinov2-base": "facebook/dinov2-with-registers-base",
+    "dinov2-small": "facebook/dinov2-with-registers-small",
+    "tiny": None,
+}
+#: 0-based blocks tapped by default; ``hidden_states[k + 1]`` is block k's output.
+DEFAULT_TAPS: tuple[int, ...] = (2, 5, 8, 11)
+#: ImageNet statistics, as in the DINOv2 image processor.
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+_TINY_CONFIG = dict(
+    hidden_size=32,
+    num_hidden_layers=12,
+    num_attention_heads=2,
+    mlp_ratio=2,
+    patch_size=14,
+    image_size=112,
+    num_register_tokens=4,
+)
+_TINY_SEED = 0
+
+
+@contextlib.contextmanager
+def _quiet_transformers() -> Iterator[None]:
+    """Hide transformers' per-file loading / saving bars (a backbone loads in about a second)."""
+    from transformers.utils import logging as hf_logging
+
+    enabled = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if enabled:
+            hf_logging.enable_progress_bar()
+
+
+def tiny_backbone_dir() -> Path:
+    """Build (once) and return the folder of the tiny random DINOv2-with-registers checkpoint."""
+    target = cache_dir() / "models" / "dinov2-tiny"
+    if (target / "config.json").is_file():
+        return target
+    from transformers import Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(_TINY_SEED)
+        model = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**_TINY_CONFIG))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".dinov2-tiny.", dir=target.parent))
+    try:
+        with _quiet_transformers():
+            model.save_pretrained(tmp)
+        try:
+            os.rename(tmp, target)
+        except OSError:  # another process built it first
+            if not (target / "config.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def resolve_backbone(name_or_path: str, allow_download: bool = False) -> Path:
+    """Local folder of a backbone: registry name, folder or hub id (offline by default)."""
+    if name_or_path == "tiny":
+        return tiny_backbone_dir()
+    source = BACKBONES.get(name_or_path) or name_or_path
+    return resolve_checkpoint(
+        source, allow_download=allow_download, what="DINOv2 backbone", flag="--allow-download"
+    )
+
+
+class FrozenDinov2(nn.Module):
+    """A DINOv2-with-registers model that returns patch-token grids of the tapped blocks.
+
+    It is frozen (no parameter requires grad), always in eval mode, and runs under
+    ``torch.no_grad`` so no activations are kept for backward. Input: normalised images
+    [B, 3, H, W] with H and W multiples of the patch size; output: one [B, d, H/p, W/p] map per tap
+    (CLS and register tokens dropped).
+    """
+
+    def __init__(self, model: nn.Module, taps: tuple[int, ...] = DEFAULT_TAPS) -> None:
+        super().__init__()
+        config = model.config
+        if getattr(config, "model_type", None) != "dinov2_with_registers":
+            raise ValueError(
+                f"backbone must be a DINOv2 with registers (model_type 'dinov2_with_registers'), "
+                f"got {getattr(config, 'model_type', None)!r}"
+            )
+        bad = [t for t in taps if not 0 <= t < config.num_hidden_layers]
+        if bad:
+            raise ValueError(
+                f"taps {bad} out of range: the backbone has blocks "
+                f"0..{config.num_hidden_layers - 1}"
+            )
+        self.model = model
+        self.taps = tuple(taps)
+        self.hidden_size = int(config.hidden_size)
+        self.patch_size = int(config.patch_size)
+        self.num_prefix_tokens = 1 + int(config.num_register_tokens)
+        self.requires_grad_(False)
+        super().train(False)
+
+    def train(self, mode: bool = True) -> FrozenDinov2:
+        """Stay in eval mode whatever the parent module asks (the backbone is a fixed prior)."""
+        return super().train(False)
+
+    def check_size(self, height: int, width: int) -> None:
+        """Raise ``ValueError`` unless the patch size divides both sides."""
+        if height % self.patch_size or width % self.patch_size:
+            raise ValueError(
+                f"input size {height}x{width} is not divisible by the backbone patch size "
+                f"{self.patch_size}; use e.g. {self.patch_size * max(1, height // self.patch_size)}"
+            )
+
+    def forward(self, pixel_values: torch.Tensor) -> list[torch.Tensor]:
+        batch, _, height, width = pixel_values.shape
+        self.check_size(height, width)
+        grid = (height // self.patch_size, width // self.patch_size)
+        with torch.no_grad():
+            out = self.model(pixel_values=pixel_values, output_hidden_states=True)
+            maps = []
+            for block in self.taps:
+                tokens = out.hidden_states[block + 1][:, self.num_prefix_tokens :]
+                maps.append(tokens.transpose(1, 2).reshape(batch, self.hidden_size, *grid))
+        return maps
+
+
+def load_backbone(
+    name_or_path: str = "dinov2-base",
+    *,
+    taps: tuple[int, ...] = DEFAULT_TAPS,
+    allow_download: bool = False,
+) -> FrozenDinov2:
+    """Load a frozen DINOv2-with-registers backbone by registry name, folder or hub id."""
+    from transformers import Dinov2WithRegistersModel
+
+    folder = resolve_backbone(name_or_path, allow_download=allow_download)
+    with _quiet_transformers():
+        model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
+    return FrozenDinov2(model, taps)
+
+
+def random_backbone(
+    name: str = "dinov2-base", *, taps: tuple[int, ...] = DEFAULT_TAPS
+) -> FrozenDinov2:
+    """A randomly initialised backbone with the architecture of ``name`` (for benchmarks only).
+
+    ``dinov2-base`` / ``dinov2-small`` use the published ViT-B/14 and ViT-S/14 shapes; nothing is
+    downloaded.
+    """
+    from transformers import Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+
+    shapes = {
+        "dinov2-base": dict(hidden_size=768, num_attention_heads=12),
+        "dinov2-small": dict(hidden_size=384, num_attention_heads=6),
+        "tiny": dict(_TINY_CONFIG),
+    }
+    if name not in shapes:
+        raise ValueError(f"unknown backbone shape {name!r}; expected one of {', '.join(shapes)}")
+    config = dict(num_hidden_layers=12, patch_size=14, image_size=518, num_register_tokens=4)
+    config.update(shapes[name])
+    return FrozenDinov2(Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**config)), taps)

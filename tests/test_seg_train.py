@@ -1,0 +1,233 @@
+"""The trainer: it learns on synthetic scenes, resumes exactly, runs DDP, loads runs back."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from affprobe.synth import render_dataset
+from segmentation.train import TrainConfig, load_run, save_weights, train
+
+CATEGORIES = ["knife", "spoon", "hammer", "turner", "cup"]  # all seven affordances
+SMALL = dict(
+    detail_channels=(16, 32, 32, 48),
+    proj_channels=16,
+    fusion_channels=48,
+    decoder_channels=(48, 32, 32, 16),
+    normal_hidden=8,
+)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """A synthetic UMD set (35 train / 15 val frames) and a private cache for the module."""
+    cache = tmp_path_factory.mktemp("cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AFFPROBE_CACHE", str(cache))
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the machine's 2 cores are shared: 1 thread is faster here
+        root = render_dataset(
+            tmp_path_factory.mktemp("synth") / "umd",
+            instances_per_category=2,
+            frames_per_instance=10,
+            height=96,
+            width=128,
+            progress=False,
+            categories=CATEGORIES,
+        )
+        yield {"root": root, "cache": cache}
+        torch.set_num_threads(threads)
+
+
+def config(env, out: Path, **overrides) -> TrainConfig:
+    base = dict(
+        data=str(env["root"]),
+        out=str(out),
+        backbone="tiny",
+        crop=84,
+        size=84,
+        batch_size=2,
+        num_workers=0,
+        augment=False,
+        lr=5e-3,
+        warmup_epochs=0.5,
+        **SMALL,
+    )
+    return TrainConfig(**{**base, **overrides})
+
+
+def metrics(run: Path) -> list[dict[str, float]]:
+    with open(run / "metrics.csv", newline="") as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def test_segmentation_learns_on_synthetic_scenes(env, tmp_path):
+    """Segmentation only, 8 epochs at 84 px (about 20 s): loss falls, val IoU rises."""
+    run = train(config(env, tmp_path / "seg", epochs=8, no_normals=True), progress=False)
+    rows = metrics(run)
+    assert len(rows) == 8
+    assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
+    best_late = max(r["val_miou"] for r in rows[-3:])
+    assert best_late > 0.08 and best_late > 4 * rows[0]["val_miou"]
+
+
+def test_multitask_run_layout_and_exact_resume(env, tmp_path):
+    straight = train(config(env, tmp_path / "straight", epochs=3), progress=False)
+    rows = metrics(straight)
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert rows[-1]["train_loss"] < 0.7 * rows[0]["train_loss"]
+    assert rows[-1]["val_normal_deg"] < rows[0]["val_normal_deg"] - 8.0
+    for name in (
+        "run.json",
+        "metrics.csv",
+        "curves.png",
+        "best.safetensors",
+        "last.safetensors",
+        "last_state.pt",
+    ):
+        assert (straight / name).is_file(), name
+    info = json.loads((straight / "run.json").read_text())
+    best_epoch = min(rows, key=lambda r: r["val_loss"])["epoch"]
+    assert info["best_epoch"] == best_epoch and info["config"]["lr"] == 5e-3
+    assert info["trained_parameters"] == sum(
+        v.numel()
+        for k, v in load_file(straight / "last.safetensors").items()
+        if "running" not in k and "num_batches" not in k
+    )
+    assert not any(k.startswith("backbone.") for k in load_file(straight / "best.safetensors"))
+    torch.load(straight / "last_state.pt", weights_only=True)
+
+    resumed_dir = tmp_path / "resumed"
+    train(config(env, resumed_dir, epochs=3), progress=False, stop_after=1)
+    assert len(metrics(resumed_dir)) == 1
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(config(env, resumed_dir, epochs=3), progress=False)
+    with pytest.raises(ValueError, match="lr 0.005 -> 0.001"):
+        train(config(env, resumed_dir, epochs=3, lr=1e-3, resume=True), progress=False)
+    train(config(env, resumed_dir, epochs=3, resume=True), progress=False)
+    a, b = load_file(straight / "last.safetensors"), load_file(resumed_dir / "last.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
+    assert [r["val_loss"] for r in metrics(resumed_dir)] == pytest.approx(
+        [r["val_loss"] for r in rows], rel=1e-5
+    )
+
+    model, loaded = load_run(straight)
+    assert loaded == config(env, tmp_path / "straight", epochs=3)
+    assert not model.training
+    images = torch.rand(1, 3, 84, 84)
+    out = model(images)
+    assert out["logits"].shape == (1, 7, 84, 84) and out["normals"].shape == (1, 3, 84, 84)
+    save_weights(model, straight / "best.safetensors", arch="deeplabv3")
+    with pytest.raises(ValueError, match="holds a 'deeplabv3' model but a 'dinov2-decoder'"):
+        load_run(straight)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_torchrun_ddp_two_cpu_processes(env, tmp_path):
+    out = tmp_path / "ddp"
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(_free_port()),
+        "-m",
+        "segmentation.cli",
+        "train",
+        "--data",
+        str(env["root"]),
+        "--out",
+        str(out),
+        "--backbone",
+        "tiny",
+        "--crop",
+        "56",
+        "--size",
+        "56",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "4",
+        "--max-frames",
+        "8",
+        "--num-workers",
+        "0",
+        "--no-progress",
+    ]
+    environment = {**os.environ, "AFFPROBE_CACHE": str(env["cache"]), "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("trained parameters:") == 1  # only rank 0 reports and writes
+    info = json.loads((out / "run.json").read_text())
+    assert info["world_size"] == 2
+    assert info["max_param_divergence"] == 0.0  # DDP kept both replicas identical
+    rows = metrics(out)
+    assert [r["epoch"] for r in rows] == [1, 2]
+    # both shards together saw every training frame once per epoch, and every val frame
+    assert all(r["train_samples"] == 8 and r["val_samples"] == 8 for r in rows)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "best.safetensors",
+        "curves.png",
+        "last.safetensors",
+        "last_state.pt",
+        "metrics.csv",
+        "run.json",
+    ]
+
+
+def test_cli_train_reports_bad_input_in_one_line(env, tmp_path, capsys):
+    from segmentation.cli import main
+
+    base = [
+        "train",
+        "--data",
+        str(env["root"]),
+        "--out",
+        str(tmp_path / "r"),
+        "--crop",
+        "84",
+        "--num-workers",
+        "0",
+        "--no-progress",
+    ]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AFFPROBE_CACHE", str(env["cache"]))
+        assert main([*base, "--backbone", "tiny", "--size", "80"]) == 2
+        assert "not divisible by the backbone patch size 14" in capsys.readouterr().err
+        assert main([*base, "--backbone", str(tmp_path / "missing"), "--size", "84"]) == 2
+        err = capsys.readouterr().err
+        assert str(tmp_path / "missing") in err and err.count("\n") == 1
+        assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 2
+        assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_config_round_trips_through_run_json(env, tmp_path):
+    from segmentation.train import config_from_dict
+
+    c = replace(config(env, tmp_path), taps=(1, 4, 7, 10), intrinsics=(1.0, 2.0, 3.0, 4.0))
+    from affprobe.io import to_jsonable
+
+    assert config_from_dict(json.loads(json.dumps(to_jsonable(c)))) == c
