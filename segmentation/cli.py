@@ -6,6 +6,9 @@ from affprobe.cli_util import run_cli
 
 #: Modules that each add sub-commands through ``register(subparsers)``.
 COMMAND_MODULES = [
+    "segmentation.cli_eval",
+    "segmentation.cli_train",
+    "affprobe.cli_data",
 ]
 
 

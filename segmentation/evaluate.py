@@ -1,0 +1,374 @@
+"""Evaluate predictions as the aff-seg-eval toolkit does: PNG folders, or a checkpoint end to end.
+
+Label maps travel as 8-bit single-channel PNGs holding the ids 0..7, named like the official
+ground-truth PNGs (``<tool>_<NN>_<frame>.png``, the UMD frame stem), so a prediction folder and
+a ground-truth folder written here can also be fed unchanged to the official scorer
+(``eval_toolkit.py --pred_dir ... --ann_dir ...``), which pairs files by name.
+
+Outputs of an evaluation folder:
+
+* ``per_image.csv``: image, tool, category, then ``<class>_tp/_fp/_fn/_fbeta`` for 7 classes
+  (an empty ``_fbeta`` where the class is not in that image's ground truth);
+* ``per_class.csv`` and ``per_class.md``: summed TP/FP/FN, Jaccard and F^w_beta (x100);
+* ``summary.json``: mean Jaccard and F^w_beta, per-class values, normal metrics when present;
+* ``normals_per_tool.csv`` (checkpoints predicting normals);
+* ``pred/`` and ``gt/`` label PNGs and ``examples/`` (Fig. 4 material) for checkpoints;
+* ``run.json``: the config and library versions.
+
+Example:
+    >>> result = evaluate_folders("preds/", "gt/", out_dir="eval/")  # doctest: +SKIP
+    >>> round(result.summary["jaccard"], 2)  # doctest: +SKIP
+    80.29
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from affprobe.io import atomic_path, write_json, write_run_info, write_text
+from segmentation.collapse import DEFAULT_TAU, collapse
+from segmentation.scoring import NormalScorer, SegmentationScorer, check_label_map
+
+NORMAL_REGIONS = ("object", "valid")
+
+
+@dataclass
+class EvalConfig:
+    """Settings of an evaluation (written to ``run.json``).
+
+    Attributes:
+        beta2: beta^2 of the weighted F-measure (0.3 as in the paper's Tab. 2; the official
+            toolkit's own default call is equivalent to 1.0).
+        tau: the Eq. (3) threshold.
+        normal_region: pixels scored for normals: ``object`` (ground-truth label > 0 and a
+            valid target normal) or ``valid`` (every pixel with a valid target normal).
+        batch_size: frames per forward pass (checkpoints).
+        device: torch device for checkpoints.
+        examples: how many frames (one per tool first) to save for the Fig. 4 grid.
+        limit: evaluate only the first ``limit`` frames (quick looks; ``None`` = all).
+        progress: show progress bars.
+    """
+
+    beta2: float = 0.3
+    tau: float = DEFAULT_TAU
+    normal_region: str = "object"
+    batch_size: int = 4
+    device: str = "cpu"
+    examples: int = 6
+    limit: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.beta2 <= 0:
+            raise ValueError(f"beta2 must be > 0, got {self.beta2}")
+        if not 0.0 <= self.tau < 1.0:
+            raise ValueError(f"tau must be in [0, 1), got {self.tau}")
+        if self.normal_region not in NORMAL_REGIONS:
+            raise ValueError(
+                f"normal_region must be one of {', '.join(NORMAL_REGIONS)}, "
+                f"got {self.normal_region!r}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass
+class EvalResult:
+    """What an evaluation measured (percentages x100) and where it was written."""
+
+    summary: dict[str, Any]
+    per_class: list[dict[str, Any]]
+    per_image: list[dict[str, Any]]
+    normals_per_tool: list[dict[str, Any]] = field(default_factory=list)
+    out_dir: Path | None = None
+
+
+# --- label PNGs -----------------------------------------------------------------------------
+
+
+def label_png_name(instance: str, frame: str) -> str:
+    """The official ground-truth file name of a UMD frame: ``knife_01_00000003.png``."""
+    return f"{instance}_{frame}.png"
+
+
+def write_label_png(path: str | os.PathLike[str], labels: Any) -> Path:
+    """Write a label map (ids 0..7) as an 8-bit greyscale PNG, atomically."""
+    from PIL import Image
+
+    path = Path(path)
+    arr = check_label_map(labels, name=str(path))
+    with atomic_path(path) as tmp:
+        Image.fromarray(arr).save(tmp, format="PNG")
+    return path
+
+
+def read_label_png(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a single-channel label PNG as uint8 [H, W], checking ids are in 0..7."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"missing label PNG {path}")
+    try:
+        with Image.open(path) as image:
+            mode = image.mode
+            arr = np.asarray(image)
+    except (UnidentifiedImageError, OSError) as err:
+        raise ValueError(f"corrupt label PNG {path}: {err}") from None
+    if mode not in ("L", "P", "I", "I;16", "I;16B", "I;16L"):
+        raise ValueError(
+            f"{path}: PIL mode {mode!r}; expected a single-channel label PNG (8-bit greyscale "
+            "ids 0..7, as the official scorer reads them), not a colour image"
+        )
+    return check_label_map(arr.astype(np.int64), name=str(path))
+
+
+def pair_label_folders(
+    pred_dir: str | os.PathLike[str], gt_dir: str | os.PathLike[str]
+) -> list[tuple[str, Path, Path]]:
+    """``(name, pred_path, gt_path)`` for every PNG, requiring the two folders' names to match."""
+    pred_dir, gt_dir = Path(pred_dir), Path(gt_dir)
+    for folder, what in ((pred_dir, "prediction"), (gt_dir, "ground-truth")):
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{what} folder {folder} does not exist")
+    preds = {p.name for p in pred_dir.iterdir() if p.suffix.lower() == ".png"}
+    gts = {p.name for p in gt_dir.iterdir() if p.suffix.lower() == ".png"}
+    if not gts:
+        raise FileNotFoundError(f"ground-truth folder {gt_dir} holds no .png label maps")
+    only_pred, only_gt = sorted(preds - gts), sorted(gts - preds)
+    if only_pred or only_gt:
+
+        def some(names: list[str]) -> str:
+            return ", ".join(names[:3]) + (f" (+{len(names) - 3} more)" if len(names) > 3 else "")
+
+        parts = []
+        if only_gt:
+            parts.append(f"{len(only_gt)} in {gt_dir} have no prediction: {some(only_gt)}")
+        if only_pred:
+            parts.append(f"{len(only_pred)} in {pred_dir} have no ground truth: {some(only_pred)}")
+        raise ValueError("PNG names do not pair up: " + "; ".join(parts))
+    return [(name[:-4], pred_dir / name, gt_dir / name) for name in sorted(gts)]
+
+
+# --- outputs --------------------------------------------------------------------------------
+
+
+def _csv_text(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(
+                {k: "" if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
+            )
+    return buffer.getvalue()
+
+
+def per_class_markdown(per_class: list[dict[str, Any]], summary: dict[str, Any]) -> str:
+    """The per-class table (Jaccard and F^w_beta x100, summed TP/FP/FN) in Markdown."""
+
+    def num(x: float) -> str:
+        return "—" if math.isnan(x) else f"{x:.2f}"
+
+    lines = [
+        f"| Class | Jaccard | F^w_beta (beta^2={summary['beta2']:g}) | TP | FP | FN | F images |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in per_class:
+        lines.append(
+            f"| {r['class']} | {num(r['jaccard'])} | {num(r['fbeta'])} | {r['tp']} | {r['fp']} "
+            f"| {r['fn']} | {r['fbeta_images']} |"
+        )
+    lines.append(
+        f"| **Mean** | **{num(summary['jaccard'])}** | **{num(summary['fbeta'])}** | | | | |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(
+    out_dir: str | os.PathLike[str],
+    scorer: SegmentationScorer,
+    config: EvalConfig,
+    normals: NormalScorer | None = None,
+    **extra: Any,
+) -> EvalResult:
+    """Write the CSV, Markdown and JSON outputs of an evaluation; return the result."""
+    result = collect(scorer, normals, **extra)
+    out = Path(out_dir)
+    write_text(out / "per_image.csv", _csv_text(result.per_image))
+    write_text(out / "per_class.csv", _csv_text(result.per_class))
+    write_text(out / "per_class.md", per_class_markdown(result.per_class, result.summary))
+    if normals is not None:
+        write_text(out / "normals_per_tool.csv", _csv_text(result.normals_per_tool))
+    write_json(out / "summary.json", result.summary)
+    write_run_info(out, config, **extra)
+    result.out_dir = out
+    return result
+
+
+def collect(
+    scorer: SegmentationScorer, normals: NormalScorer | None = None, **extra: Any
+) -> EvalResult:
+    """Gather the scorers' tables into an :class:`EvalResult` (nothing written)."""
+    if not scorer.images:
+        raise ValueError("nothing was evaluated: no image pairs")
+    summary = scorer.summary()
+    summary["normals"] = None if normals is None else normals.summary()
+    summary |= extra
+    return EvalResult(
+        summary=summary,
+        per_class=scorer.per_class(),
+        per_image=scorer.per_image(),
+        normals_per_tool=[] if normals is None else normals.per_tool(),
+    )
+
+
+# --- PNG folders ----------------------------------------------------------------------------
+
+
+def evaluate_folders(
+    pred_dir: str | os.PathLike[str],
+    gt_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str] | None = None,
+    config: EvalConfig | None = None,
+) -> EvalResult:
+    """Score a folder of predicted label PNGs against a folder of ground-truth PNGs.
+
+    Every file must pair by name and size; ids must be in 0..7. Writes the outputs to
+    ``out_dir`` when given.
+    """
+    from tqdm import tqdm
+
+    config = config or EvalConfig()
+    pairs = pair_label_folders(pred_dir, gt_dir)
+    if config.limit is not None:
+        pairs = pairs[: config.limit]
+    scorer = SegmentationScorer(beta2=config.beta2)
+    for name, pred_path, gt_path in tqdm(pairs, desc="scoring", disable=not config.progress):
+        pred, gt = read_label_png(pred_path), read_label_png(gt_path)
+        if pred.shape != gt.shape:
+            raise ValueError(
+                f"{name}: prediction {pred_path} is {pred.shape[1]}x{pred.shape[0]} but ground "
+                f"truth {gt_path} is {gt.shape[1]}x{gt.shape[0]} (width x height)"
+            )
+        scorer.add(name, pred, gt)
+    extra = {"pred_dir": str(pred_dir), "gt_dir": str(gt_dir)}
+    if out_dir is None:
+        return collect(scorer, **extra)
+    return write_outputs(out_dir, scorer, config, **extra)
+
+
+# --- a checkpoint end to end ----------------------------------------------------------------
+
+
+def _device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _write_rgb_png(path: Path, rgb: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(tmp, "PNG")
+
+
+def _save_example(
+    folder: Path, name: str, image, label: np.ndarray, pred: np.ndarray, normals
+) -> None:
+    from segmentation.seg_report import colorize_labels, colorize_normals
+
+    rgb = (image.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+    _write_rgb_png(folder / f"{name}_rgb.png", rgb)
+    _write_rgb_png(folder / f"{name}_gt.png", colorize_labels(label))
+    _write_rgb_png(folder / f"{name}_pred.png", colorize_labels(pred))
+    if normals is not None:
+        _write_rgb_png(folder / f"{name}_normals.png", colorize_normals(normals))
+
+
+def evaluate_checkpoint(
+    run_dir: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str],
+    split: str = "test",
+    out_dir: str | os.PathLike[str] | None = None,
+    config: EvalConfig | None = None,
+    which: str = "best",
+) -> EvalResult:
+    """Run a trained model over a split, export label PNGs, score them and the normals.
+
+    Frames go through the run's own data settings (centre crop, size, normal source) without
+    augmentation; the exported ground truth is the same crop, so both folders pair by name and
+    size for the official scorer. ``out_dir`` defaults to ``<run_dir>/eval-<split>``.
+    """
+    import dataclasses
+
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from segmentation.data import UMDSegmentationDataset
+    from segmentation.train import load_run
+
+    config = config or EvalConfig()
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval-{split}"
+    device = _device(config.device)
+    model, train_config = load_run(run_dir, device, which)
+    data_config = dataclasses.replace(train_config, max_frames=None)
+    dataset = UMDSegmentationDataset(data_dir, split, data_config, augment=False)
+    if config.limit is not None:
+        dataset.frames = dataset.frames[: config.limit]
+    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=0)
+    scorer = SegmentationScorer(beta2=config.beta2)
+    normal_scorer: NormalScorer | None = None
+    example_tools: set[str] = set()
+    examples: list[tuple] = []
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc=f"eval {split}", disable=not config.progress):
+            outputs = model(batch["image"].to(device))
+            probs = torch.sigmoid(outputs["logits"].float()).cpu()
+            preds = collapse(probs, config.tau).numpy()
+            normals = outputs.get("normals")
+            normals = None if normals is None else normals.float().cpu()
+            if normals is not None and normal_scorer is None:
+                normal_scorer = NormalScorer()
+            for i in range(preds.shape[0]):
+                instance, frame = batch["frame"]["instance"][i], batch["frame"]["frame"][i]
+                name = label_png_name(instance, frame)[:-4]
+                label = batch["label"][i].numpy().astype(np.uint8)
+                write_label_png(out / "pred" / f"{name}.png", preds[i])
+                write_label_png(out / "gt" / f"{name}.png", label)
+                scorer.add(name, preds[i], label)
+                pred_n = None
+                if normals is not None:
+                    pred_n = normals[i].permute(1, 2, 0).numpy()
+                    target_n = batch["normals"][i].permute(1, 2, 0).numpy()
+                    region = label > 0 if config.normal_region == "object" else None
+                    mask = np.ones(label.shape, bool) if region is None else region
+                    normal_scorer.add(name, pred_n, target_n, mask)
+                if len(examples) < config.examples and instance not in example_tools:
+                    example_tools.add(instance)
+                    examples.append((name, batch["image"][i], label, preds[i], pred_n))
+    for example in examples:
+        _save_example(out / "examples", *example)
+    extra = {
+        "checkpoint": str(run_dir),
+        "weights": which,
+        "arch": train_config.arch,
+        "data": str(data_dir),
+        "split": split,
+        "crop": train_config.crop,
+        "size": train_config.size,
+    }
+    return write_outputs(out, scorer, config, normal_scorer, **extra)

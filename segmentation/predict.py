@@ -1,0 +1,290 @@
+"""Predict on one image: affordance maps, normals and grasp packets, with a Fig. 4 style overlay.
+
+The image goes through the run's own preprocessing (the centre ``crop`` window, resized to
+``size`` when the two differ); the maps are mapped back onto the full frame (zero outside the
+window), so the packets' pixels are in the input image's coordinates and the 3-D points use the
+full frame's intrinsics. Cropping and resizing only change intrinsics, so the points are the
+same either way.
+
+Example:
+    >>> result = predict_file("runs/seed42", "mug.jpg", depth="mug_depth.png", tasks=["grasp"],
+    ...                       out_dir="out/")  # doctest: +SKIP
+    >>> result.packets[0].point  # doctest: +SKIP
+    (0.012, -0.034, 0.71)
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from affprobe.io import atomic_path, write_json, write_run_info
+from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES, affordance_id
+from affprobe.umd import KINECT_V1, UMD_HEIGHT, UMD_WIDTH, Intrinsics
+from segmentation.collapse import DEFAULT_TAU, collapse
+from segmentation.grasp import GraspPacket, grasp_packets, intrinsics_tuple
+
+#: Length of the drawn normal arrow, metres (when depth is known) or pixels (when not).
+ARROW_METRES = 0.05
+ARROW_PIXELS = 40.0
+
+
+@dataclass
+class PredictConfig:
+    """What ``segment predict`` was asked for (written to ``run.json`` beside the outputs)."""
+
+    checkpoint: str
+    image: str
+    depth: str | None = None
+    intrinsics: tuple[float, float, float, float] | None = None
+    tasks: list[str] | None = None
+    tau: float = DEFAULT_TAU
+    out_dir: str | None = None
+    device: str = "cpu"
+    weights: str = "best"
+
+
+@dataclass
+class Prediction:
+    """Full-frame outputs of one image."""
+
+    probabilities: np.ndarray  # [7, H, W]
+    normals: np.ndarray | None  # [H, W, 3], 0 outside the window
+    labels: np.ndarray  # [H, W] uint8 (Eq. 3)
+    window: tuple[int, int, int]  # x0, y0, crop
+
+
+@dataclass
+class PredictResult:
+    """Packets, the full-frame prediction and the files written."""
+
+    packets: list[GraspPacket]
+    prediction: Prediction
+    intrinsics: tuple[float, float, float, float]
+    intrinsics_source: str
+    files: dict[str, Path] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "intrinsics": list(self.intrinsics),
+            "intrinsics_source": self.intrinsics_source,
+            "packets": [p.as_dict() for p in self.packets],
+            "files": {k: str(v) for k, v in self.files.items()},
+        }
+
+
+def predict_maps(
+    model: Any, rgb: np.ndarray, crop: int, size: int, device: str = "cpu"
+) -> Prediction:
+    """Run ``model`` on the centre ``crop`` window of an RGB uint8 image, resized to ``size``."""
+    import torch
+    import torch.nn.functional as F
+
+    from segmentation.augment import crop_matrix, warp
+
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an RGB image [H, W, 3], got shape {list(rgb.shape)}")
+    height, width = rgb.shape[:2]
+    if crop > height or crop > width:
+        raise ValueError(
+            f"the image is {width}x{height} but the model works on a centre {crop}x{crop} crop"
+        )
+    x0, y0 = (width - crop) // 2, (height - crop) // 2
+    image = torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1).float() / 255.0
+    if crop == size:
+        window = image[:, y0 : y0 + crop, x0 : x0 + crop]
+    else:
+        window = warp({"image": image}, crop_matrix((height, width), crop, size), (size, size))[
+            "image"
+        ]
+    with torch.inference_mode():
+        out = model(window[None].to(device))
+    probs = torch.sigmoid(out["logits"].float()).cpu()
+    normals = out.get("normals")
+    normals = None if normals is None else normals.float().cpu()
+    if crop != size:
+        probs = F.interpolate(probs, size=(crop, crop), mode="bilinear", align_corners=False)
+        if normals is not None:
+            normals = F.interpolate(
+                normals, size=(crop, crop), mode="bilinear", align_corners=False
+            )
+            normals = F.normalize(normals, dim=1, eps=1e-6)
+    full = np.zeros((NUM_AFFORDANCES, height, width), np.float32)
+    full[:, y0 : y0 + crop, x0 : x0 + crop] = probs[0].numpy()
+    full_normals = None
+    if normals is not None:
+        full_normals = np.zeros((height, width, 3), np.float32)
+        full_normals[y0 : y0 + crop, x0 : x0 + crop] = normals[0].permute(1, 2, 0).numpy()
+    return Prediction(full, full_normals, collapse(full), (x0, y0, crop))
+
+
+def _project(point: np.ndarray, k: tuple[float, float, float, float]) -> tuple[float, float]:
+    fx, fy, cx, cy = k
+    return fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
+
+
+def render_overlay(
+    rgb: np.ndarray,
+    prediction: Prediction,
+    packets: list[GraspPacket],
+    intrinsics: tuple[float, float, float, float],
+    tau: float = DEFAULT_TAU,
+) -> np.ndarray:
+    """RGB uint8 overlay: the packets' masks (or all classes) and each normal as an arrow.
+
+    The arrow starts at the packet's pixel and ends at the projection of ``p + 5 cm * n``
+    (or 40 px along ``(n_x, n_y)`` when the point is unknown); a ring marks ``u_c``.
+    """
+    from PIL import Image, ImageDraw
+
+    from segmentation.seg_report import PALETTE
+
+    out = np.asarray(rgb, dtype=np.float32).copy()
+    classes = [p.class_id for p in packets] or list(range(1, NUM_AFFORDANCES + 1))
+    for c in classes:
+        mask = prediction.probabilities[c - 1] > tau
+        if len(packets) != 1:
+            mask &= prediction.labels == c  # several classes: show the Eq. (3) map
+        out[mask] = 0.45 * out[mask] + 0.55 * np.array(PALETTE[c], np.float32)
+    x0, y0, crop = prediction.window
+    image = Image.fromarray(np.clip(out, 0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(image)
+    draw.rectangle([x0 - 0.5, y0 - 0.5, x0 + crop - 0.5, y0 + crop - 0.5], outline=(255, 255, 255))
+    scale = max(1.0, min(image.size) / 240.0)
+    for packet in packets:
+        if not packet.found or packet.pixel is None:
+            continue
+        u, v = packet.pixel
+        colour = PALETTE[packet.class_id]
+        if packet.normal is not None:
+            n = np.asarray(packet.normal)
+            if packet.point is not None:
+                end = _project(np.asarray(packet.point) + ARROW_METRES * n, intrinsics)
+            else:
+                end = (u + ARROW_PIXELS * scale * n[0], v + ARROW_PIXELS * scale * n[1])
+            _arrow(draw, (u, v), end, width=max(2, int(2 * scale)))
+        r = 4 * scale
+        draw.ellipse(
+            [u - r, v - r, u + r, v + r], outline=(255, 255, 255), width=max(1, int(scale))
+        )
+        draw.text((u + r + 2, v - r - 10), packet.task, fill=colour)
+    return np.asarray(image)
+
+
+def _arrow(draw: Any, start: tuple[float, float], end: tuple[float, float], width: int) -> None:
+    draw.line([start, end], fill=(255, 255, 255), width=width)
+    d = np.subtract(end, start)
+    length = float(np.hypot(*d))
+    if length < 1e-6:
+        return
+    d /= length
+    head = min(10.0, 0.4 * length) * width / 2
+    left = np.array(end) - head * d + 0.5 * head * np.array([-d[1], d[0]])
+    right = np.array(end) - head * d - 0.5 * head * np.array([-d[1], d[0]])
+    draw.polygon([tuple(end), tuple(left), tuple(right)], fill=(255, 255, 255))
+
+
+def default_intrinsics(height: int, width: int) -> Intrinsics:
+    """Kinect v1 intrinsics, scaled to a frame that is not 640 x 480."""
+    if (height, width) == (UMD_HEIGHT, UMD_WIDTH):
+        return KINECT_V1
+    return KINECT_V1.scaled(width / UMD_WIDTH, height / UMD_HEIGHT)
+
+
+def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
+    """Depth in metres from a uint16 millimetre PNG or a float ``.npy`` in metres."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        if not path.is_file():
+            raise FileNotFoundError(f"missing depth file {path}")
+        depth = np.load(path, allow_pickle=False)
+        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
+            raise ValueError(
+                f"depth file {path}: expected float metres [H, W], got {depth.dtype} "
+                f"{list(depth.shape)}"
+            )
+        return np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    from affprobe.umd import read_depth
+
+    return read_depth(path)
+
+
+def predict_file(
+    checkpoint: str | os.PathLike[str],
+    image: str | os.PathLike[str],
+    *,
+    depth: str | os.PathLike[str] | None = None,
+    intrinsics: Any | None = None,
+    tasks: list[str] | None = None,
+    tau: float = DEFAULT_TAU,
+    out_dir: str | os.PathLike[str] | None = None,
+    device: str = "cpu",
+    weights: str = "best",
+) -> PredictResult:
+    """Predict on an image file and compute grasp packets (every class found, or ``tasks``).
+
+    With ``out_dir``: writes ``<stem>_overlay.png``, ``<stem>_labels.png`` (Eq. 3 label ids,
+    8-bit) and ``<stem>_packets.json``, plus ``run.json``.
+    """
+    from affprobe.umd import read_rgb
+    from segmentation.evaluate import write_label_png
+    from segmentation.train import load_run
+
+    for task in tasks or []:
+        affordance_id(task)
+    rgb = read_rgb(image)
+    height, width = rgb.shape[:2]
+    depth_map = None
+    if depth is not None:
+        depth_map = read_depth_file(depth)
+        if depth_map.shape != (height, width):
+            raise ValueError(
+                f"depth {depth} is {depth_map.shape[1]}x{depth_map.shape[0]} but image {image} "
+                f"is {width}x{height}"
+            )
+    if intrinsics is None:
+        k = intrinsics_tuple(default_intrinsics(height, width))
+        source = f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to {width}x{height}"
+    else:
+        k, source = intrinsics_tuple(intrinsics), "given"
+    model, config = load_run(checkpoint, device, weights)
+    prediction = predict_maps(model, rgb, config.crop, config.size, device)
+    packets = grasp_packets(
+        prediction.probabilities,
+        tasks,
+        depth=depth_map,
+        intrinsics=k,
+        normals=prediction.normals,
+        tau=tau,
+    )
+    result = PredictResult(packets, prediction, k, source)
+    if out_dir is not None:
+        out = Path(out_dir)
+        stem = Path(image).stem
+        overlay = render_overlay(rgb, prediction, packets, k, tau)
+        from PIL import Image
+
+        with atomic_path(out / f"{stem}_overlay.png") as tmp:
+            Image.fromarray(overlay).save(tmp, format="PNG")
+        result.files["overlay"] = out / f"{stem}_overlay.png"
+        result.files["labels"] = write_label_png(out / f"{stem}_labels.png", prediction.labels)
+        result.files["packets"] = out / f"{stem}_packets.json"
+        write_json(result.files["packets"], result.as_dict())
+        config_out = PredictConfig(
+            str(checkpoint),
+            str(image),
+            None if depth is None else str(depth),
+            k,
+            tasks,
+            tau,
+            str(out),
+            device,
+            weights,
+        )
+        write_run_info(out, config_out, classes=list(AFFORDANCES))
+    return result
