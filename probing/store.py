@@ -12,13 +12,17 @@ Anyone can read it without this package::
     from safetensors.numpy import load_file
     index = pd.read_csv("OUT/index.csv")
     states = load_file("OUT/full.safetensors")["states"]   # [N, L+1, d]
+
+``probe extract`` writes stores without holding a condition's tensor in memory: chunk files are
+memory-mapped (``memmap_states``) and streamed into the final files (``write_states``).
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+import struct
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +44,8 @@ INDEX_COLUMNS: tuple[str, ...] = (
     "image_path",
     "instruction",
 )
+#: Index columns written by ``probe extract`` beyond the required ones.
+OPTIONAL_INDEX_COLUMNS: tuple[str, ...] = ("mismatched_image_path",)
 #: Manifest keys that must agree between stores mixed in one sweep.
 COMPATIBILITY_KEYS: tuple[str, ...] = ("prompt_set_hash", "image_set_hash")
 STATES_KEY = "states"
@@ -128,3 +134,100 @@ def save_store(
     full_manifest = {"conditions": list(states), **dict(manifest)}
     write_json(path / "manifest.json", full_manifest)
     return open_store(path)
+
+
+# --- Streaming writes: what ``probe extract`` uses so memory does not grow with N ------------
+
+_SAFETENSORS_DTYPES: dict[str, str] = {"float32": "F32", "float16": "F16"}
+_NUMPY_DTYPES: dict[str, str] = {v: k for k, v in _SAFETENSORS_DTYPES.items()}
+
+
+def _states_header(shape: tuple[int, ...], dtype: np.dtype, metadata: Mapping[str, str] | None):
+    if dtype.name not in _SAFETENSORS_DTYPES:
+        raise ValueError(f"states dtype {dtype.name} not storable; expected float32 or float16")
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    header: dict[str, Any] = {"__metadata__": dict(metadata)} if metadata else {}
+    header[STATES_KEY] = {
+        "dtype": _SAFETENSORS_DTYPES[dtype.name],
+        "shape": [int(x) for x in shape],
+        "data_offsets": [0, nbytes],
+    }
+    text = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return struct.pack("<Q", len(text)) + text
+
+
+def write_states(
+    path: str | os.PathLike[str],
+    blocks: Iterable[np.ndarray],
+    shape: tuple[int, ...],
+    dtype: str | np.dtype = "float32",
+    metadata: Mapping[str, str] | None = None,
+) -> Path:
+    """Stream row blocks into a safetensors file holding one tensor ``states`` of ``shape``.
+
+    ``blocks`` yields arrays of shape ``[k, *shape[1:]]`` whose rows, concatenated, are the
+    tensor. The file is the one ``safetensors.numpy.save_file`` writes, built without holding the
+    tensor in memory, and appears atomically.
+    """
+    dtype = np.dtype(dtype)
+    header = _states_header(tuple(shape), dtype, metadata)
+    rows = 0
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(header)
+        for block in blocks:
+            if block.dtype != dtype or tuple(block.shape[1:]) != tuple(shape[1:]):
+                raise ValueError(
+                    f"{path}: block of dtype {block.dtype} and shape {block.shape} does not fit "
+                    f"states of dtype {dtype} and shape {tuple(shape)}"
+                )
+            fh.write(np.ascontiguousarray(block).tobytes())
+            rows += block.shape[0]
+        if rows != shape[0]:
+            raise ValueError(f"{path}: got {rows} rows, expected {shape[0]}")
+    return Path(path)
+
+
+def _read_header(path: Path) -> tuple[dict[str, Any], int]:
+    with open(path, "rb") as fh:
+        raw = fh.read(8)
+        if len(raw) < 8:
+            raise ValueError(f"{path}: not a safetensors file (truncated)")
+        (length,) = struct.unpack("<Q", raw)
+        try:
+            return json.loads(fh.read(length)), 8 + length
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path}: not a safetensors file ({err})") from None
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors file, reading only its header."""
+    header, _ = _read_header(Path(path))
+    return dict(header.get("__metadata__", {}))
+
+
+def memmap_states(path: str | os.PathLike[str]) -> np.ndarray:
+    """The ``states`` tensor of a safetensors file as a read-only memory map (no copy)."""
+    path = Path(path)
+    header, data_start = _read_header(path)
+    info = header.get(STATES_KEY)
+    if info is None or info.get("dtype") not in _NUMPY_DTYPES:
+        raise ValueError(f"{path}: no float32/float16 tensor {STATES_KEY!r}")
+    return np.memmap(
+        path,
+        dtype=np.dtype(_NUMPY_DTYPES[info["dtype"]]),
+        mode="r",
+        offset=data_start + int(info["data_offsets"][0]),
+        shape=tuple(info["shape"]),
+    )
+
+
+def write_index(path: str | os.PathLike[str], index: pd.DataFrame) -> Path:
+    """Write ``index.csv`` atomically: the required columns, then any optional ones present."""
+    columns = list(INDEX_COLUMNS) + [c for c in OPTIONAL_INDEX_COLUMNS if c in index.columns]
+    missing = [c for c in INDEX_COLUMNS if c not in index.columns]
+    if missing:
+        raise ValueError(f"index is missing columns {missing}")
+    with atomic_path(path) as tmp:
+        index.loc[:, columns].to_csv(tmp, index=False)
+    return Path(path)

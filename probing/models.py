@@ -1,0 +1,312 @@
+"""The model registry and offline loading of Qwen3-VL-family checkpoints (Psi0, Qwen3-VL-2B, tiny).
+
+``--model`` takes a registry name, a local checkpoint folder, or a Hugging Face id (``owner/name``).
+Nothing is downloaded unless ``allow_download=True``; ``trust_remote_code`` is never used; weights
+load from safetensors only, unless ``allow_pickle=True`` is given for a folder that holds only
+pickled weights.
+
+Example:
+    >>> from probing.models import load_model
+    >>> loaded = load_model("tiny")  # doctest: +SKIP
+    >>> loaded.num_layers, loaded.hidden_size  # doctest: +SKIP
+    (5, 64)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from affprobe.checkpoints import resolve_checkpoint
+from affprobe.io import sha256_json
+
+#: Architectures the extraction engine knows (it relies on Qwen3-VL's M-RoPE and DeepStack API).
+SUPPORTED_MODEL_TYPES: tuple[str, ...] = ("qwen3_vl",)
+DTYPES: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
+DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+_PICKLED_SUFFIXES = (".bin", ".pt", ".pth")
+_PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
+_VOLATILE_CONFIG_KEYS = ("transformers_version", "_name_or_path", "_commit_hash")
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Where a registry model lives.
+
+    Attributes:
+        name: the registry name.
+        source: a Hugging Face repo id, or ``"builtin"`` for the locally built tiny models.
+        subfolder: the folder inside the repo that holds the checkpoint.
+        processor_source: where to read the processor when the checkpoint folder has none.
+        description: one line for ``--help`` and the README.
+    """
+
+    name: str
+    source: str
+    subfolder: str | None = None
+    processor_source: str | None = None
+    description: str = ""
+
+
+REGISTRY: dict[str, ModelSpec] = {
+    spec.name: spec
+    for spec in (
+        ModelSpec("tiny", "builtin", description="small random Qwen3-VL built locally (default)"),
+        ModelSpec(
+            "tiny-control", "builtin", description="a second tiny random Qwen3-VL (other seed)"
+        ),
+        ModelSpec(
+            "psi0",
+            "USC-PSI-Lab/psi-model",
+            subfolder="psi0/pre.fast.1by1.2601091803.ckpt.ego200k.he30k",
+            processor_source="Qwen/Qwen3-VL-2B-Instruct",
+            description="Psi0 stage-1 VLM backbone (Qwen3-VL-2B pretrained on egocentric video)",
+        ),
+        ModelSpec(
+            "psi0-egodex",
+            "USC-PSI-Lab/psi-model",
+            subfolder="psi0/pre.fast.egodex.2512241941.ckpt200k",
+            processor_source="Qwen/Qwen3-VL-2B-Instruct",
+            description="Psi0 EgoDex-only pretraining ablation",
+        ),
+        ModelSpec(
+            "qwen3-vl-2b",
+            "Qwen/Qwen3-VL-2B-Instruct",
+            description="the base Qwen3-VL-2B-Instruct (control of Tab. 6)",
+        ),
+    )
+}
+
+
+@dataclass
+class LoadedModel:
+    """A model ready for extraction, with what the store's manifest records about it."""
+
+    model: Any
+    processor: Any
+    name: str
+    path: Path
+    processor_path: Path
+    dtype: Any
+    device: Any
+    config_hash: str
+    weights_fingerprint: str
+
+    @property
+    def num_layers(self) -> int:
+        """Number of ``hidden_states`` entries: decoder layers + 1."""
+        return int(self.model.config.text_config.num_hidden_layers) + 1
+
+    @property
+    def hidden_size(self) -> int:
+        return int(self.model.config.text_config.hidden_size)
+
+
+def _looks_like_hub_id(text: str) -> bool:
+    parts = text.split("/")
+    return len(parts) == 2 and all(parts) and not text.startswith((".", "~"))
+
+
+def resolve_model(
+    name_or_path: str | os.PathLike[str],
+    checkpoint: str | os.PathLike[str] | None = None,
+    allow_download: bool = False,
+) -> tuple[str, Path, ModelSpec | None]:
+    """Return ``(name, local folder, registry spec or None)`` for a ``--model`` value.
+
+    Raises:
+        ValueError: ``name_or_path`` is neither a registry name, a folder, nor ``owner/name``.
+        CheckpointNotFoundError: the checkpoint is not available offline.
+    """
+    text = str(name_or_path)
+    spec = REGISTRY.get(text)
+    if spec is not None:
+        if checkpoint is not None:
+            root = Path(checkpoint).expanduser()
+            if spec.subfolder and (root / spec.subfolder).is_dir():
+                root = root / spec.subfolder
+            return spec.name, resolve_checkpoint(root, what=f"model {spec.name!r}"), spec
+        if spec.source == "builtin":
+            from probing.tiny_model import ensure_tiny_model
+
+            return spec.name, ensure_tiny_model(spec.name), spec
+        path = resolve_checkpoint(
+            spec.source,
+            subfolder=spec.subfolder,
+            allow_download=allow_download,
+            what=f"model {spec.name!r}",
+        )
+        return spec.name, path, spec
+    if checkpoint is not None:
+        return text, resolve_checkpoint(checkpoint, what=f"model {text!r}"), None
+    local = Path(text).expanduser()
+    if local.is_dir():
+        return local.resolve().name, local.resolve(), None
+    if _looks_like_hub_id(text) or os.sep in text or text.startswith((".", "~")):
+        return text, resolve_checkpoint(text, allow_download=allow_download), None
+    raise ValueError(
+        f"unknown model {text!r}: not a registry name, a local folder, or a Hugging Face id "
+        f"(owner/name); registry names: {', '.join(REGISTRY)}"
+    )
+
+
+def config_hash(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a checkpoint's ``config.json`` (without version and path fields)."""
+    config = json.loads((Path(path) / "config.json").read_text(encoding="utf-8"))
+    for key in _VOLATILE_CONFIG_KEYS:
+        config.pop(key, None)
+    return sha256_json(config)
+
+
+def weight_files(path: str | os.PathLike[str], allow_pickle: bool = False) -> list[Path]:
+    """The weight files of a checkpoint folder: safetensors, or pickled ones if allowed."""
+    path = Path(path)
+    safetensors = sorted(path.glob("*.safetensors"))
+    if safetensors:
+        return safetensors
+    pickled = sorted(p for p in path.iterdir() if p.suffix in _PICKLED_SUFFIXES)
+    if pickled and not allow_pickle:
+        raise ValueError(
+            f"{path} holds only pickled weights ({', '.join(p.name for p in pickled)}), which can "
+            "run arbitrary code when loaded; pass --allow-pickle (allow_pickle=True) if you trust "
+            "it"
+        )
+    if not pickled:
+        raise FileNotFoundError(f"{path}: no weight files (*.safetensors) found")
+    return pickled
+
+
+def weights_fingerprint(files: list[Path], window: int = 1 << 20, windows: int = 16) -> str:
+    """A content fingerprint of weight files: SHA-256 over names, sizes and bytes.
+
+    Files up to ``window * windows`` bytes are hashed whole; larger ones through their
+    safetensors header (names, shapes, offsets) plus ``windows`` evenly spaced windows, so a
+    multi-GB checkpoint is fingerprinted in well under a second.
+    """
+    digest = hashlib.sha256()
+    for file in files:
+        size = file.stat().st_size
+        digest.update(f"{file.name}\0{size}\0".encode())
+        with open(file, "rb") as fh:
+            if size <= window * windows:
+                digest.update(fh.read())
+                continue
+            if file.suffix == ".safetensors":
+                (header_len,) = struct.unpack("<Q", fh.read(8))
+                digest.update(fh.read(min(header_len, size - 8)))
+            for k in range(windows):
+                fh.seek((size - window) * k // (windows - 1))
+                digest.update(fh.read(window))
+    return "sha256:" + digest.hexdigest()
+
+
+def resolve_dtype(dtype: str, device: Any, config: Any) -> Any:
+    """``auto``: float32 on CPU, the checkpoint's own dtype on CUDA (bfloat16 for Qwen3-VL-2B)."""
+    import torch
+
+    if dtype not in DTYPES:
+        raise ValueError(f"unknown dtype {dtype!r}; expected one of {', '.join(DTYPES)}")
+    if dtype != "auto":
+        return getattr(torch, dtype)
+    if device.type == "cpu":
+        return torch.float32
+    stored = getattr(config, "dtype", None) or getattr(config, "torch_dtype", None)
+    if isinstance(stored, str):
+        stored = getattr(torch, stored, None)
+    return stored if stored in (torch.float16, torch.bfloat16, torch.float32) else torch.float32
+
+
+def resolve_device(device: str, local_rank: int = 0) -> Any:
+    """``auto``: CUDA when available (``cuda:LOCAL_RANK`` under torchrun), else CPU."""
+    import torch
+
+    if device not in DEVICES and not device.startswith("cuda:"):
+        raise ValueError(f"unknown device {device!r}; expected one of {', '.join(DEVICES)}")
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError("device 'cuda' requested but torch sees no CUDA device")
+        return torch.device(device if ":" in device else f"cuda:{local_rank}")
+    return torch.device("cpu")
+
+
+def _processor_path(path: Path, spec: ModelSpec | None, allow_download: bool) -> Path:
+    if any((path / name).exists() for name in _PROCESSOR_FILES):
+        return path
+    if spec is not None and spec.processor_source:
+        return resolve_checkpoint(
+            spec.processor_source,
+            allow_download=allow_download,
+            what=f"processor for {spec.name!r} (the checkpoint folder {path} has none)",
+        )
+    raise FileNotFoundError(
+        f"{path}: no processor files ({' or '.join(_PROCESSOR_FILES)}); the folder must hold the "
+        "processor and tokenizer saved with save_pretrained"
+    )
+
+
+def load_model(
+    name_or_path: str | os.PathLike[str],
+    checkpoint: str | os.PathLike[str] | None = None,
+    dtype: str = "auto",
+    device: str = "auto",
+    allow_download: bool = False,
+    allow_pickle: bool = False,
+    local_rank: int = 0,
+) -> LoadedModel:
+    """Load a Qwen3-VL-family checkpoint and its processor, offline unless ``allow_download``.
+
+    Args:
+        name_or_path: a registry name (:data:`REGISTRY`), a local folder, or a Hugging Face id.
+        checkpoint: a local folder read instead of the registry's location.
+        dtype: ``auto`` (float32 on CPU, the checkpoint's dtype on CUDA), or a torch dtype name.
+        device: ``auto``, ``cpu``, ``cuda`` (or ``cuda:N``).
+        allow_download: fetch a missing checkpoint from the Hugging Face hub.
+        allow_pickle: accept a folder that holds only pickled (``.bin``) weights.
+        local_rank: the CUDA device index used with ``device="auto"|"cuda"`` (torchrun).
+
+    Example:
+        >>> loaded = load_model("tiny", dtype="float32", device="cpu")  # doctest: +SKIP
+    """
+    from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor
+
+    if dtype not in DTYPES:
+        raise ValueError(f"unknown dtype {dtype!r}; expected one of {', '.join(DTYPES)}")
+    torch_device = resolve_device(device, local_rank)
+    name, path, spec = resolve_model(name_or_path, checkpoint, allow_download)
+    if not (path / "config.json").exists():
+        raise FileNotFoundError(f"{path}: no config.json; not a Hugging Face checkpoint folder")
+    config = AutoConfig.from_pretrained(path, trust_remote_code=False)
+    if config.model_type not in SUPPORTED_MODEL_TYPES:
+        raise ValueError(
+            f"{path}: model_type {config.model_type!r} is not supported; the extraction engine "
+            f"handles {', '.join(SUPPORTED_MODEL_TYPES)}"
+        )
+    files = weight_files(path, allow_pickle)
+    torch_dtype = resolve_dtype(dtype, torch_device, config)
+    processor_path = _processor_path(path, spec, allow_download)
+    model = AutoModelForImageTextToText.from_pretrained(
+        path,
+        dtype=torch_dtype,
+        use_safetensors=files[0].suffix == ".safetensors",
+        trust_remote_code=False,
+    )
+    model = model.to(torch_device).eval()
+    processor = AutoProcessor.from_pretrained(processor_path, trust_remote_code=False)
+    return LoadedModel(
+        model=model,
+        processor=processor,
+        name=name,
+        path=path,
+        processor_path=processor_path,
+        dtype=torch_dtype,
+        device=torch_device,
+        config_hash=config_hash(path),
+        weights_fingerprint=weights_fingerprint(files),
+    )

@@ -1,0 +1,399 @@
+"""Extraction: stored states equal a plain per-sample Hugging Face forward; the store's format,
+deduplication, refusal of incompatible folders, and clear errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from test_extract_helpers import small_image_set, tiny_cache_dir
+
+from probing.extract import extract_store
+from probing.samples import mismatch_map
+from probing.store import INDEX_COLUMNS
+
+CONDITIONS4 = ("full", "instruction_only", "image_only", "mismatched")
+TOLERANCE = 1e-5  # relative: max |ours - reference| / max |reference| per (sample, layer)
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory):
+    return tiny_cache_dir(tmp_path_factory)
+
+
+@pytest.fixture
+def tiny_env(tiny_cache, monkeypatch):
+    """``cache_dir()`` points at the session's cache; returns the tiny model's folder."""
+    monkeypatch.setenv("AFFPROBE_CACHE", str(tiny_cache))
+    return tiny_cache / "models" / "tiny"
+
+
+@pytest.fixture(scope="session")
+def small_set(tmp_path_factory):
+    return small_image_set(tmp_path_factory)
+
+
+@pytest.fixture
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def reference_states(model_dir, index: pd.DataFrame, condition: str, pool: str) -> np.ndarray:
+    """The naive protocol: per sample, the processor and one unpadded forward (batch 1) with
+    ``output_hidden_states=True``, messages built as Psi0 builds them."""
+    from PIL import Image
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    processor = AutoProcessor.from_pretrained(model_dir)
+    model = AutoModelForImageTextToText.from_pretrained(model_dir, dtype=torch.float32).eval()
+    rows = []
+    for row in index.itertuples():
+        content = []
+        if condition != "instruction_only":
+            content.append({"type": "image"})
+        if condition != "image_only":
+            content.append({"type": "text", "text": row.instruction.lower()})
+        prompt = processor.apply_chat_template(
+            [{"role": "user", "content": content}], tokenize=False, add_generation_prompt=True
+        )
+        kwargs = {}
+        if condition != "instruction_only":
+            path = row.mismatched_image_path if condition == "mismatched" else row.image_path
+            kwargs["images"] = [Image.open(path).convert("RGB")]
+        inputs = processor(text=[prompt], return_tensors="pt", **kwargs)
+        with torch.no_grad():
+            hidden = model(**inputs, output_hidden_states=True).hidden_states
+        pooled = [h[0, -1] if pool == "last" else h[0].mean(0) for h in hidden]
+        rows.append(torch.stack(pooled).numpy())
+    return np.stack(rows)
+
+
+def relative_error(ours: np.ndarray, reference: np.ndarray) -> float:
+    return float((np.abs(ours - reference).max(-1) / np.abs(reference).max(-1)).max())
+
+
+@pytest.mark.parametrize("pool", ["last", "mean"])
+def test_states_equal_a_plain_per_sample_forward(tmp_path, tiny_env, small_set, one_thread, pool):
+    instructions, images = small_set
+    from transformers import AutoProcessor
+
+    tokenizer = AutoProcessor.from_pretrained(tiny_env).tokenizer
+    lengths = sorted(len(tokenizer(i.text.lower())["input_ids"]) for i in instructions)
+    batches = [lengths[k : k + 3] for k in range(0, len(lengths), 3)]
+    assert any(len(set(b)) > 1 for b in batches), "the test needs mixed-length batches"
+
+    store = extract_store(
+        "tiny",
+        tmp_path / "store",
+        conditions=CONDITIONS4,
+        images=images,
+        instructions=instructions,
+        batch_size=3,
+        pool=pool,
+        progress=False,
+    )
+    assert store.manifest["num_layers"] == 5 and store.manifest["pooling"] == pool
+    for condition in CONDITIONS4:
+        ours = store.states(condition)
+        reference = reference_states(tiny_env, store.index, condition, pool)
+        assert ours.shape == reference.shape == (len(instructions) * 2, 5, 64)
+        assert relative_error(ours, reference) <= TOLERANCE, condition
+
+
+@pytest.fixture(scope="module")
+def base_store(tmp_path_factory, tiny_cache, small_set):
+    """One store of the small set (all four conditions), extracted once for this module."""
+    instructions, images = small_set
+    out = tmp_path_factory.mktemp("base") / "store"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AFFPROBE_CACHE", str(tiny_cache))
+        extract_store(
+            "tiny",
+            out,
+            conditions=CONDITIONS4,
+            images=images,
+            instructions=instructions,
+            batch_size=4,
+            progress=False,
+        )
+    return out
+
+
+def test_store_is_readable_without_the_package_and_deduplicates(base_store, small_set):
+    from safetensors.numpy import load_file
+
+    instructions, images = small_set
+    index = pd.read_csv(base_store / "index.csv", keep_default_na=False)
+    assert list(index.columns[: len(INDEX_COLUMNS)]) == list(INDEX_COLUMNS)
+    # Instruction-major order, every image of the instruction's category.
+    assert index["instruction_id"].tolist() == [i.id for i in instructions for _ in range(2)]
+    assert all(index["image_path"].map(lambda p: p.startswith("/")))
+    for row in index.itertuples():
+        assert row.image_path in map(str, images[row.object])
+        assert (
+            row.affordance_id
+            == {"contain": 4, "grasp": 1, "cut": 2, "wrap-grasp": 7}[row.affordance]
+        )
+
+    states = {c: load_file(base_store / f"{c}.safetensors")["states"] for c in CONDITIONS4}
+    assert all(s.shape == (len(index), 5, 64) and s.dtype == np.float32 for s in states.values())
+    # The same input gives the same stored row, bit for bit; different inputs differ.
+    for _, group in index.groupby("image_path"):
+        rows = states["image_only"][group.index]
+        assert (rows == rows[0]).all()
+    for _, group in index.groupby("instruction_id"):
+        rows = states["instruction_only"][group.index]
+        assert (rows == rows[0]).all()
+        assert not np.allclose(states["full"][group.index[0]], states["full"][group.index[1]])
+    assert not np.allclose(states["full"], states["instruction_only"])
+    assert not np.allclose(states["full"], states["mismatched"])
+    # Layer 0 of instruction_only is the embedding of the last token: the same for every row.
+    assert np.allclose(states["instruction_only"][:, 0], states["instruction_only"][0, 0])
+
+    manifest = json.loads((base_store / "manifest.json").read_text())
+    required = {
+        "model", "model_path", "config_hash", "weights_fingerprint", "versions",
+        "prompt_set_hash", "image_set_hash", "conditions", "pooling", "layer_convention",
+        "num_layers", "hidden_size", "dtype", "templates", "created",
+    }  # fmt: skip
+    assert required <= set(manifest)
+    assert manifest["conditions"] == list(CONDITIONS4) and manifest["model"] == "tiny"
+    user = "<|im_start|>user\n"
+    tail = "<|im_end|>\n<|im_start|>assistant\n"
+    image = "<|vision_start|><|image_pad|><|vision_end|>"
+    assert manifest["templates"] == {
+        "full": f"{user}{image}{{instruction}}{tail}",
+        "instruction_only": f"{user}{{instruction}}{tail}",
+        "image_only": f"{user}{image}{tail}",
+        "mismatched": f"{user}{image}{{instruction}}{tail}",
+    }
+    from prompts import prompt_set_hash
+
+    assert manifest["prompt_set_hash"] == prompt_set_hash(instructions)
+    assert json.loads((base_store / "run.json").read_text())["config"]["batch_size"] == 4
+    assert sorted(p.name for p in base_store.iterdir()) == sorted(
+        ["index.csv", "manifest.json", "run.json", *(f"{c}.safetensors" for c in CONDITIONS4)]
+    )
+
+
+def test_mismatched_shows_an_image_of_another_category(base_store, small_set):
+    index = pd.read_csv(base_store / "index.csv", keep_default_na=False)
+    _, images = small_set
+    category_of = {str(p): c for c, paths in images.items() for p in paths}
+    shown = index["mismatched_image_path"].map(category_of)
+    assert (shown != index["object"]).all()
+    # A fixed derangement: each category always borrows from the same other category.
+    assert (
+        index.groupby("object")["mismatched_image_path"]
+        .apply(lambda s: s.map(category_of).nunique())
+        .eq(1)
+        .all()
+    )
+    swap = mismatch_map(images)
+    assert sorted(swap.values()) == sorted(swap) and all(a != b for a, b in swap.items())
+    borrowed = {row.object: category_of[row.mismatched_image_path] for row in index.itertuples()}
+    assert borrowed == swap
+    # Over the whole taxonomy: a derangement whose image never carries the category's own
+    # affordances, except grasp (shared by 14 of the 17 categories, so unavoidable).
+    from affprobe.taxonomy import CATEGORIES, CATEGORY_AFFORDANCES
+
+    full = mismatch_map(CATEGORIES)
+    assert sorted(full.values()) == sorted(full) == sorted(CATEGORIES)
+    for category, other in full.items():
+        assert other != category
+        assert set(CATEGORY_AFFORDANCES[category]) & set(CATEGORY_AFFORDANCES[other]) <= {"grasp"}
+
+
+def test_rerun_is_a_no_op_and_no_resume_recomputes_the_same_bytes(
+    tmp_path, base_store, tiny_env, small_set
+):
+    instructions, images = small_set
+    out = tmp_path / "store"
+    shutil.copytree(base_store, out)
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
+    kwargs = dict(images=images, instructions=instructions, batch_size=4, progress=False)
+    extract_store("tiny", out, conditions=CONDITIONS4, **kwargs)
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == before
+    extract_store("tiny", out, conditions=CONDITIONS4, resume=False, **kwargs)
+    for name, (mtime, data) in before.items():
+        if name.endswith(".safetensors") or name == "index.csv":
+            assert (out / name).stat().st_mtime_ns != mtime and (out / name).read_bytes() == data
+
+
+def test_adding_a_condition_keeps_the_existing_files(tmp_path, base_store, tiny_env, small_set):
+    instructions, images = small_set
+    out = tmp_path / "store"
+    shutil.copytree(base_store, out)
+    (out / "mismatched.safetensors").unlink()
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["conditions"] = ["full", "instruction_only", "image_only"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    kept = {c: (out / f"{c}.safetensors").read_bytes() for c in manifest["conditions"]}
+    store = extract_store(
+        "tiny",
+        out,
+        conditions=("mismatched",),
+        images=images,
+        instructions=instructions,
+        batch_size=4,
+        progress=False,
+    )
+    assert store.manifest["conditions"] == list(CONDITIONS4)
+    assert {c: (out / f"{c}.safetensors").read_bytes() for c in kept} == kept
+    # The one-shot store batched these inputs with others: equal within tolerance, not bitwise.
+    one_shot = pd.read_csv(base_store / "index.csv", keep_default_na=False)
+    assert store.index.equals(one_shot)
+    from safetensors.numpy import load_file
+
+    reference = load_file(base_store / "mismatched.safetensors")["states"]
+    assert relative_error(store.states("mismatched"), reference) <= TOLERANCE
+
+
+def test_a_store_of_another_model_or_prompt_set_is_refused(
+    tmp_path, base_store, tiny_env, small_set
+):
+    from probing.tiny_model import TinySpec, build_tiny_model, tokenizer_corpus
+
+    instructions, images = small_set
+    out = tmp_path / "store"
+    shutil.copytree(base_store, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    other = build_tiny_model(tmp_path / "other-model", TinySpec(seed=7), tokenizer_corpus())
+    kwargs = dict(images=images, batch_size=4, progress=False)
+    with pytest.raises(ValueError, match="weights_fingerprint") as err:
+        extract_store(str(other), out, instructions=instructions, **kwargs)
+    assert "'tiny'" in str(err.value) and "other-model" in str(err.value)
+    with pytest.raises(ValueError, match="prompt_set_hash"):
+        extract_store("tiny", out, instructions=instructions[:-1], **kwargs)
+    with pytest.raises(ValueError, match="pooling"):
+        extract_store("tiny", out, instructions=instructions, pool="mean", **kwargs)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_bad_input_gives_one_clear_error_and_writes_nothing(tmp_path, tiny_env, small_set):
+    from affprobe.checkpoints import CheckpointNotFoundError
+
+    instructions, images = small_set
+    out = tmp_path / "store"
+    kwargs = dict(instructions=instructions, images=images, progress=False)
+    with pytest.raises(ValueError, match="unknown condition 'fulll'"):
+        extract_store("tiny", out, conditions=("fulll",), **kwargs)
+    with pytest.raises(ValueError, match="unknown model 'tinyy'.*tiny, tiny-control, psi0"):
+        extract_store("tinyy", out, **kwargs)
+    with pytest.raises(CheckpointNotFoundError, match="psi-model.*--allow-download"):
+        extract_store("psi0", out, **kwargs)
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    bad = {**images, "bowl": [corrupt, images["bowl"][1]]}
+    with pytest.raises(ValueError, match=f"image file {corrupt} is corrupt"):
+        extract_store("tiny", out, **{**kwargs, "images": bad})
+    missing = {**images, "bowl": [tmp_path / "nope.png"]}
+    with pytest.raises(FileNotFoundError, match="nope.png not found"):
+        extract_store("tiny", out, **{**kwargs, "images": missing})
+    with pytest.raises(ValueError, match="no images for categories \\['bowl'\\]"):
+        extract_store("tiny", out, **{**kwargs, "images": {c: images[c] for c in ("knife", "mug")}})
+    assert not out.exists()
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not empty and holds no activation store"):
+        extract_store("tiny", out, **kwargs)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+def test_the_protocol_has_1360_samples_and_computes_each_unique_input_once():
+    from affprobe.taxonomy import CATEGORIES
+    from probing.extract import plan_units
+    from probing.samples import build_samples, input_key, unique_inputs
+    from prompts import load_instructions
+
+    images = {c: [f"/img/{c}_{k}.png" for k in range(4)] for c in CATEGORIES}
+    samples = build_samples(load_instructions(), images)
+    assert len(samples) == 1360
+    counts = {c: len(unique_inputs(samples, [c])) for c in CONDITIONS4}
+    assert counts == {"full": 1360, "instruction_only": 340, "image_only": 68, "mismatched": 1360}
+    keys = unique_inputs(samples, CONDITIONS4)
+    assert len(keys) == 1360 + 340 + 68 + 1360
+    units = plan_units(keys, {k: len(k.instruction) for k in keys}, batch_size=8)
+    image_units = [u for u in units if u.image]
+    assert len(image_units) == 68  # the vision encoder and the prefix run once per image
+    planned = [k for u in units for b in u.batches for k in b]
+    assert sorted(planned) == sorted(keys) and all(len(b) <= 8 for u in units for b in u.batches)
+    for unit in image_units:
+        assert all(k.image == unit.image for b in unit.batches for k in b)
+    # Every sample's input under every condition is one of the planned inputs.
+    assert {input_key(s, c) for s in samples for c in CONDITIONS4} == set(keys)
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    from probing.cli import main
+
+    assert main(["extract", "--model", "nope", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "registry names: tiny" in err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["extract", "--model", "tiny", "--out", str(tmp_path), "--conditions", "full,bogus"])
+    assert exit_info.value.code == 2
+    assert "unknown condition 'bogus'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("dtype", "stored"), [("bfloat16", "float32"), ("float16", "float16")])
+def test_states_keep_the_model_precision(tmp_path, tiny_env, small_set, dtype, stored):
+    instructions, images = small_set
+    store = extract_store(
+        "tiny",
+        tmp_path / "store",
+        conditions=("full",),
+        images=images,
+        instructions=instructions[:4],
+        dtype=dtype,
+        progress=False,
+    )
+    states = store.states("full")
+    assert states.dtype == np.dtype(stored) and store.manifest["dtype"] == stored
+    assert store.manifest["model_dtype"] == dtype
+    # Every stored value is one the model's dtype can hold: upcast losslessly, never rounded.
+    as_model = torch.from_numpy(states.astype(np.float32)).to(getattr(torch, dtype)).float()
+    assert torch.equal(as_model, torch.from_numpy(states.astype(np.float32)))
+
+
+def test_streamed_states_files_are_safetensors_files_and_memory_stays_flat(tmp_path):
+    import tracemalloc
+
+    from safetensors.numpy import load_file, save_file
+
+    from probing.store import memmap_states, write_states
+
+    rng = np.random.default_rng(0)
+    small = rng.standard_normal((6, 5, 16)).astype(np.float16)
+    save_file({"states": small}, str(tmp_path / "reference.safetensors"))
+    blocks = (small[i : i + 2] for i in range(0, 6, 2))
+    write_states(tmp_path / "ours.safetensors", blocks, small.shape, "float16")
+    assert (tmp_path / "ours.safetensors").read_bytes() == (
+        tmp_path / "reference.safetensors"
+    ).read_bytes()
+
+    shape = (1024, 8, 1024)  # 32 MiB of float32
+    source = tmp_path / "source.safetensors"
+    rows = (rng.standard_normal((64, *shape[1:]), dtype=np.float32) for _ in range(16))
+    write_states(source, rows, shape, "float32", metadata={"keys": "[]"})
+    mapped = memmap_states(source)
+    tracemalloc.start()
+    write_states(tmp_path / "copy.safetensors", (mapped[i : i + 1] for i in range(1024)), shape)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1 << 20, f"peak {peak} bytes while streaming 32 MiB"
+    assert np.array_equal(load_file(tmp_path / "copy.safetensors")["states"], mapped)
+
+    with pytest.raises(ValueError, match="does not fit"):
+        write_states(tmp_path / "bad.safetensors", [small[:, :4]], small.shape, "float16")
+    with pytest.raises(ValueError, match="got 2 rows, expected 6"):
+        write_states(tmp_path / "bad.safetensors", [small[:2]], small.shape, "float16")
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith((".", "bad"))]
