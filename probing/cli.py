@@ -7,6 +7,8 @@ from affprobe.cli_util import run_cli
 #: Modules that each add sub-commands through ``register(subparsers)``.
 COMMAND_MODULES = [
     "prompts.cli",
+    "probing.cli_extract",
+    "probing.cli_sweep",
 ]
 
 

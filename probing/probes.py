@@ -1,0 +1,798 @@
+"""Linear (Eq. 4) and MLP probes, trained for many layers and seeds in one batched computation.
+
+Two levels:
+
+* ``fit_linear_stack`` / ``fit_mlp_stack`` train one independent probe per (layer, seed) at once.
+  The states ``X`` are ``[L, N, d]`` (layers x samples x features), shared by the seeds; each seed
+  has its own training rows (``train``: ``[S, N]`` bool) and, for the control task, its own labels
+  (``y``: ``[N]`` or ``[S, N]``, integers ``0..K-1``). They return a stack whose
+  ``predict(X)`` gives ``[L, S, N]`` labels.
+* ``LinearProbe`` / ``MLPProbe`` are scikit-learn estimators over the same code for one 2-D
+  problem, so a probe drops into ``cross_val_score``, ``Pipeline``, ``clone``, ...
+
+Both standardise every feature with the training rows' mean and standard deviation (per layer and
+seed). The linear probe minimises the objective of scikit-learn's ``LogisticRegression(C=C)`` on
+standardised features, ``mean CE + ||W||^2 / (2 C n)`` (bias not penalised), with a batched
+L-BFGS that keeps every problem's own curvature pairs, step and stopping test (on CPUs with native
+bfloat16 it first runs on bfloat16 products, then polishes in float32). The MLP (one ReLU layer of
+512) follows ``MLPClassifier``'s loss, initialisation, Adam and stopping rule. On CPU, layers are
+processed in cache-sized chunks; on a GPU all layers and seeds of a condition go in one pass.
+
+Example:
+    >>> import numpy as np
+    >>> from probing.probes import LinearProbe
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.normal(size=(200, 16)); y = (X[:, 0] > 0).astype(int)
+    >>> LinearProbe().fit(X[:150], y[:150]).score(X[150:], y[150:]) > 0.9
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+Tensor = torch.Tensor
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; anything else is passed to ``torch.device``."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _labels_per_seed(y: Tensor, n_seeds: int, n: int) -> Tensor:
+    y = y.long()
+    if y.dim() == 1:
+        y = y.expand(n_seeds, n)
+    if tuple(y.shape) != (n_seeds, n):
+        raise ValueError(f"labels have shape {tuple(y.shape)}; expected [{n}] or [{n_seeds}, {n}]")
+    return y
+
+
+def _check_inputs(X: Tensor, train: Tensor, n_classes: int, y: Tensor) -> None:
+    if X.dim() != 3:
+        raise ValueError(f"states have shape {tuple(X.shape)}; expected [layers, rows, features]")
+    if train.dim() != 2 or train.shape[1] != X.shape[1]:
+        raise ValueError(f"train mask has shape {tuple(train.shape)}; expected [S, {X.shape[1]}]")
+    if (train.sum(1) == 0).any():
+        raise ValueError("a seed has no training rows")
+    if y.min() < 0 or y.max() >= n_classes:
+        raise ValueError(f"labels must lie in 0..{n_classes - 1}")
+
+
+def standardization(X: Tensor, train: Tensor) -> tuple[Tensor, Tensor]:
+    """Training-row mean and standard deviation per (layer, seed, feature), in float64.
+
+    Returns ``mean, scale`` of shape ``[L, S, d]``; a feature constant on the training rows gets
+    scale 1 (as ``StandardScaler``). Each layer is first shifted by its first row, so large
+    offsets do not cancel in ``E[x^2] - E[x]^2``.
+    """
+    weights = train.to(torch.float64)
+    weights = weights / weights.sum(1, keepdim=True)  # [S, N]
+    means, scales = [], []
+    for layer in range(X.shape[0]):
+        origin = X[layer, :1].to(torch.float64)
+        x = X[layer].to(torch.float64) - origin  # [N, d]
+        m = weights @ x  # [S, d]
+        std = (weights @ x.square() - m.square()).clamp_min(0).sqrt()
+        mean = m + origin
+        std = torch.where(std <= 1e-8 * mean.abs().clamp_min(1.0), torch.ones_like(std), std)
+        means.append(mean)
+        scales.append(std)
+    return torch.stack(means), torch.stack(scales)
+
+
+def _reference(mean: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
+    """The first seed's training statistics as float32 ``[L, 1, d]`` (a per-feature frame)."""
+    return mean[:, :1].float(), scale[:, :1].float()
+
+
+def _precondition(
+    X: Tensor, mean: Tensor, scale: Tensor, extra_column: bool = False
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``X`` shifted and scaled by the first seed's training statistics (float32 ``[L, N, d]``,
+    with a last column of ones if ``extra_column``).
+
+    Standardising the result with each seed's training statistics, expressed in the new
+    coordinates (returned ``mu, sd`` ``[L, S, d]``, near 0 and 1), gives exactly that seed's
+    z-scores of the raw states; only the rounding improves.
+    """
+    L, N, d = X.shape
+    ref_mean, ref_scale = _reference(mean, scale)
+    Xp = torch.ones(L, N, d + int(extra_column), dtype=torch.float32, device=X.device)
+    for layer in range(L):
+        torch.div(X[layer] - ref_mean[layer], ref_scale[layer], out=Xp[layer, :, :d])
+    mu = ((mean - ref_mean.double()) / ref_scale.double()).float()
+    sd = (scale / ref_scale.double()).float()
+    return Xp, mu, sd
+
+
+def _folded_logits(
+    X: Tensor, mean: Tensor, scale: Tensor, coef: Tensor, intercept: Tensor
+) -> Tensor:
+    """Logits ``[L, S, N, K]`` of ``((x - mean) / scale) coef^T + intercept`` for raw ``X``.
+
+    Computed as ``(x - ref) (coef / scale)^T + const`` with ``ref`` the first seed's mean, one
+    product per layer for all seeds; the shift by a nearby float32 value loses nothing.
+    """
+    L, N, _ = X.shape
+    S, K = coef.shape[1], coef.shape[2]
+    ref = mean[:, :1].float()
+    folded = (coef.double() / scale[:, :, None, :]).float()  # [L, S, K, d]
+    offset = intercept.double() - (folded.double() * (mean - ref.double())[:, :, None, :]).sum(-1)
+    out = torch.empty(L, S, N, K, device=coef.device)
+    for layer in range(L):
+        logits = (X[layer] - ref[layer]) @ folded[layer].reshape(S * K, -1).T  # [N, S * K]
+        out[layer] = logits.view(N, S, K).transpose(0, 1) + offset[layer].float()[:, None]
+    return out
+
+
+def _standardized_layer(X: Tensor, mean: Tensor, scale: Tensor, layer: int) -> Tensor:
+    """``[S, N, d]`` float32 z-scores of layer ``layer`` of raw ``X`` under each seed's stats."""
+    ref = mean[layer, :1].float()
+    shift = (mean[layer] - ref.double()).float()[:, None]  # [S, 1, d], small
+    return ((X[layer] - ref)[None] - shift) / scale[layer].float()[:, None]
+
+
+@dataclass
+class LinearStack:
+    """Fitted linear probes for ``L`` layers x ``S`` seeds (coefficients in standardised space)."""
+
+    mean: Tensor  # [L, S, d] float64, training mean
+    scale: Tensor  # [L, S, d] float64, training std
+    coef: Tensor  # [L, S, K, d]
+    intercept: Tensor  # [L, S, K]
+    n_iter: Tensor  # [L, S] L-BFGS iterations used
+    converged: Tensor  # [L, S] False where max_iter ran out
+
+    def decision_function(self, X: Tensor) -> Tensor:
+        """Logits ``[L, S, N, K]`` for raw states ``X`` ``[L, N, d]``."""
+        X = X.to(self.coef.device)
+        return _folded_logits(X, self.mean, self.scale, self.coef, self.intercept)
+
+    def predict(self, X: Tensor) -> Tensor:
+        """Labels ``[L, S, N]`` (``0..K-1``)."""
+        return self.decision_function(X).argmax(-1)
+
+
+class _LinearObjective:
+    """Loss and gradient of the linear probes of some layers, all seeds in one pass.
+
+    The parameters of problem (layer, seed) are ``V`` ``[K, d + 1]``: logits are
+    ``[x_p, 1] V^T`` on the preconditioned states ``x_p``. With the seed's training statistics
+    ``mu, sd`` in those coordinates, ``W = V[:, :d] * sd`` and ``b = V[:, d] + V[:, :d] mu`` are the
+    coefficients on z-scores, and the penalty ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2``.
+
+    With ``dtype=torch.bfloat16`` the two products run on a bfloat16 copy of the states (about 3x
+    faster on CPUs with AVX512-BF16/AMX), accurate enough to warm-start the float32 problem.
+    """
+
+    def __init__(
+        self,
+        Xa: Tensor,
+        onehot: Tensor,
+        weight: Tensor,
+        penalty: Tensor,
+        dtype: torch.dtype = torch.float32,
+    ):
+        self.Xa = Xa.to(dtype)  # [L, N, D] preconditioned states with a column of ones
+        self.dtype = dtype
+        self.onehot = onehot  # [N, S, K]
+        self.weight = weight.T[..., None]  # [N, S, 1]: 1/n_train on training rows, else 0
+        self.penalty = penalty  # [L, S, 1, D]: lam * sd^2, 0 for the bias column
+        self._groups: Tensor | None = None
+
+    def _select(self, groups: Tensor) -> tuple[Tensor, Tensor]:
+        if self._groups is None or not torch.equal(self._groups, groups):
+            self._groups = groups
+            full = len(groups) == len(self.Xa)
+            self._X = self.Xa if full else self.Xa.index_select(0, groups)
+            self._pen = self.penalty if full else self.penalty.index_select(0, groups)
+        return self._X, self._pen
+
+    def __call__(self, theta: Tensor, groups: Tensor) -> tuple[Tensor, Tensor]:
+        """``theta`` ``[G, S, K * D]`` for layers ``groups`` -> loss ``[G, S]`` (float64), grad."""
+        X, pen = self._select(groups)
+        G, N, D = X.shape
+        S, K = self.onehot.shape[1:]
+        V = theta.view(G, S, K, D)
+        Vx = V.view(G, S * K, D).to(self.dtype)
+        logits = torch.bmm(X, Vx.mT).float().view(G, N, S, K)
+        z = logits - logits.amax(-1, keepdim=True)  # softmax by hand: 3x faster on few classes
+        e = z.exp()
+        total = e.sum(-1, keepdim=True)
+        ce = total.log() - (z * self.onehot).sum(-1, keepdim=True)  # [G, N, S, 1]
+        f = (ce * self.weight).sum((1, 3), dtype=torch.float64)
+        shrink = pen * V
+        f += 0.5 * (shrink * V).sum((2, 3), dtype=torch.float64)
+        residual = (e.div_(total) - self.onehot).mul_(self.weight)  # [G, N, S, K]
+        residual = residual.view(G, N, S * K).to(self.dtype)
+        grad = torch.bmm(residual.mT, X).float().view(G, S, K, D)
+        grad += shrink
+        return f, grad.view(G, S, K * D)
+
+
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bfloat16 products beat float32 here: CPUs with native BF16 support."""
+    return device.type == "cpu" and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    return (a * b).sum(-1)
+
+
+def _batched_lbfgs(
+    fun, theta: Tensor, *, max_iter: int, gtol: float, ftol: float = 1e-9, history: int = 10
+):
+    """Minimise independent smooth convex problems ``theta[g, s]`` (``theta``: ``[G, S, M]``).
+
+    ``fun(theta_sub, groups)`` returns losses ``[G', S]`` and gradients for the groups (layers)
+    listed in ``groups``. Each problem keeps its own curvature pairs, Armijo backtracking step and
+    stopping test (max |gradient| <= ``gtol``, or a relative decrease of the loss <= ``ftol``), so
+    the result is that of one L-BFGS run per problem; groups whose problems have all stopped are
+    dropped from later evaluations.
+    A failed line search (float32 precision exhausted) also stops a problem. Returns
+    ``theta, n_iter [G, S], converged [G, S]``; converged is False only where ``max_iter`` ran out.
+    """
+    G, S, _ = theta.shape
+    device = theta.device
+    result = theta.clone()
+    n_iter = torch.zeros(G, S, dtype=torch.long, device=device)
+    converged = torch.zeros(G, S, dtype=torch.bool, device=device)
+    groups = torch.arange(G, device=device)
+    x = theta.clone()
+    f, g = fun(x, groups)
+    active = g.abs().amax(-1) > gtol
+    pairs: list[tuple[Tensor, Tensor, Tensor]] = []  # (s, y, rho); rho = 0 marks a skipped pair
+    gamma = torch.ones(G, S, device=device)
+
+    def retire(done: Tensor) -> None:
+        result[groups[done]] = x[done]
+        converged[groups[done]] = ~active[done]
+
+    for it in range(max_iter):
+        alive = active.any(1)
+        if not bool(alive.any()):
+            break
+        if int((~alive).sum()) >= max(1, len(groups) // 10):
+            retire(~alive)
+            keep = alive.nonzero().squeeze(1)
+            x, f, g, active, gamma = x[keep], f[keep], g[keep], active[keep], gamma[keep]
+            pairs = [(s[keep], yv[keep], rho[keep]) for s, yv, rho in pairs]
+            groups = groups[keep]
+        q = g.clone()
+        alphas = []
+        for s, yv, rho in reversed(pairs):
+            a = rho * _dot(s, q)
+            q.addcmul_(yv, a[..., None], value=-1.0)
+            alphas.append(a)
+        r = q.mul_(gamma[..., None])
+        for (s, yv, rho), a in zip(pairs, reversed(alphas), strict=True):
+            beta = rho * _dot(yv, r)
+            r.addcmul_(s, (a - beta)[..., None])
+        p = r.neg_()
+        gtp = _dot(g, p)
+        uphill = gtp >= 0
+        if bool(uphill.any()):
+            p = torch.where(uphill[..., None], -g, p)
+            gtp = _dot(g, p)
+        p.mul_(active[..., None])
+        if it == 0:
+            step = (1.0 / g.abs().sum(-1)).clamp(max=1.0)
+        else:
+            step = torch.ones_like(gtp)
+        new_x, new_f, new_g = x, f, g
+        pending = active.clone()
+        for _ in range(30):
+            trial = torch.addcmul(x, p, step[..., None])
+            ft, gt = fun(trial, groups)
+            ok = pending & (ft <= f + 1e-4 * (step * gtp).double())
+            new_x = torch.where(ok[..., None], trial, new_x)
+            new_f = torch.where(ok, ft, new_f)
+            new_g = torch.where(ok[..., None], gt, new_g)
+            pending &= ~ok
+            if not bool(pending.any()):
+                break
+            step = torch.where(pending, step * 0.5, step)
+        moved = active & ~pending
+        stalled = (f - new_f) <= ftol * f.abs().clamp_min(1.0)
+        s_vec, y_vec = new_x - x, new_g - g
+        sy = _dot(s_vec, y_vec)
+        valid = moved & (sy > 1e-10)
+        rho = torch.where(valid, 1.0 / sy.clamp_min(1e-10), torch.zeros_like(sy))
+        yy = _dot(y_vec, y_vec).clamp_min(1e-30)
+        gamma = torch.where(valid, sy / yy, gamma)
+        pairs.append((s_vec, y_vec, rho))
+        if len(pairs) > history:
+            pairs.pop(0)
+        n_iter[groups] += moved.long()
+        x, f, g = new_x, new_f, new_g
+        active = moved & ~stalled & (g.abs().amax(-1) > gtol)
+    retire(torch.ones(len(groups), dtype=torch.bool, device=device))
+    return result, n_iter, converged
+
+
+#: On CPU, layers are solved in chunks whose bfloat16 states fit in about this many bytes: a
+#: chunk that stays in cache across iterations is several times faster per layer (measured on a
+#: 2-core Xeon: 1.1-2.4 ms per layer and evaluation for 1-4 layers, 4.8 ms for 29 at once).
+CPU_CHUNK_BYTES = 24 << 20
+
+
+def _layers_per_chunk(X: Tensor, requested: int | None) -> int:
+    if requested is not None:
+        if requested < 1:
+            raise ValueError(f"layers_per_chunk must be >= 1, got {requested}")
+        return requested
+    if X.device.type != "cpu":
+        return X.shape[0]
+    per_layer = X.shape[1] * (X.shape[2] + 1) * 2
+    return max(1, min(X.shape[0], CPU_CHUNK_BYTES // per_layer))
+
+
+def fit_linear_stack(
+    X: Tensor,
+    y: Tensor,
+    train: Tensor,
+    n_classes: int,
+    *,
+    C: float = 1.0,
+    tol: float = 1e-4,
+    max_iter: int = 1000,
+    bf16_warmup: bool | None = None,
+    layers_per_chunk: int | None = None,
+) -> LinearStack:
+    """Fit one multinomial logistic regression per (layer, seed) with a batched L-BFGS.
+
+    Args:
+        X: states ``[L, N, d]`` (any float dtype; not modified).
+        y: labels ``[N]`` or ``[S, N]`` in ``0..n_classes-1``.
+        train: ``[S, N]`` bool, the training rows of each seed.
+        n_classes: ``K``.
+        C: inverse L2 strength, as in scikit-learn.
+        tol: a problem stops when its max |gradient| (mean-loss scale) is below ``tol``.
+        max_iter: L-BFGS iterations at most (per phase).
+        bf16_warmup: first solve with bfloat16 products, then polish in float32 from there
+            (same optimum, fewer float32 passes); None = where bfloat16 is fast (``bf16_is_fast``).
+        layers_per_chunk: layers solved together (all seeds of a layer always are); None = all
+            on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Results do not depend
+            on it: every problem runs its own L-BFGS.
+    """
+    L, N, d = X.shape
+    train = train.to(X.device).bool()
+    S, K = train.shape[0], n_classes
+    y = _labels_per_seed(y.to(X.device), S, N)
+    _check_inputs(X, train, K, y)
+    mean, scale = standardization(X, train)
+    n_train = train.sum(1).float()
+    lam = 1.0 / (C * n_train)  # [S]
+    onehot = torch.nn.functional.one_hot(y.T, K).float()
+    weight = (train / n_train[:, None]).float()
+    warm = bf16_is_fast(X.device) if bf16_warmup is None else bf16_warmup
+    coef = torch.empty(L, S, K, d, device=X.device)
+    intercept = torch.empty(L, S, K, device=X.device)
+    n_iter = torch.zeros(L, S, dtype=torch.long, device=X.device)
+    converged = torch.zeros(L, S, dtype=torch.bool, device=X.device)
+    step = _layers_per_chunk(X, layers_per_chunk)
+    for lo in range(0, L, step):
+        part = slice(lo, min(L, lo + step))
+        Xa, mu, sd = _precondition(X[part], mean[part], scale[part], extra_column=True)
+        zeros = torch.zeros(*sd.shape[:2], 1, device=X.device)
+        penalty = torch.cat([lam[:, None] * sd.square(), zeros], -1)[:, :, None, :]
+        theta = torch.zeros(len(Xa), S, K * (d + 1), device=X.device)
+        if warm:
+            rough = _LinearObjective(Xa, onehot, weight, penalty, dtype=torch.bfloat16)
+            theta, n_iter[part], _ = _batched_lbfgs(rough, theta, max_iter=max_iter, gtol=tol)
+            del rough
+        objective = _LinearObjective(Xa, onehot, weight, penalty)
+        theta, polish, converged[part] = _batched_lbfgs(
+            objective, theta, max_iter=max_iter, gtol=tol
+        )
+        n_iter[part] += polish
+        V = theta.view(len(Xa), S, K, d + 1)
+        coef[part] = V[..., :d] * sd[:, :, None, :]
+        intercept[part] = V[..., d] + (V[..., :d] * mu[:, :, None, :]).sum(-1)
+    return LinearStack(
+        mean=mean, scale=scale, coef=coef, intercept=intercept, n_iter=n_iter, converged=converged
+    )
+
+
+@dataclass
+class MLPStack:
+    """Fitted one-hidden-layer ReLU probes for ``L`` layers x ``S`` seeds."""
+
+    mean: Tensor  # [L, S, d] float64
+    scale: Tensor  # [L, S, d] float64
+    w1: Tensor  # [L, S, d, H]
+    b1: Tensor  # [L, S, H]
+    w2: Tensor  # [L, S, H, K]
+    b2: Tensor  # [L, S, K]
+    n_iter: Tensor  # [L, S] epochs run
+
+    def decision_function(self, X: Tensor) -> Tensor:
+        """Logits ``[L, S, N, K]`` for raw states ``X`` ``[L, N, d]``."""
+        X = X.to(self.w1.device)
+        out = []
+        for layer in range(X.shape[0]):
+            z = _standardized_layer(X, self.mean, self.scale, layer)
+            h = torch.relu(torch.baddbmm(self.b1[layer][:, None], z, self.w1[layer]))
+            out.append(torch.baddbmm(self.b2[layer][:, None], h, self.w2[layer]))
+        return torch.stack(out)
+
+    def predict(self, X: Tensor) -> Tensor:
+        """Labels ``[L, S, N]`` (``0..K-1``)."""
+        return self.decision_function(X).argmax(-1)
+
+
+def _glorot(rng: np.random.Generator, fan_in: int, fan_out: int) -> tuple[np.ndarray, np.ndarray]:
+    bound = np.sqrt(6.0 / (fan_in + fan_out))  # MLPClassifier's init for ReLU nets
+    weight = rng.uniform(-bound, bound, (fan_in, fan_out)).astype(np.float32)
+    return weight, rng.uniform(-bound, bound, fan_out).astype(np.float32)
+
+
+def _epoch_batches(
+    rows: Sequence[np.ndarray], rngs: Sequence[np.random.Generator], batch_size: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One epoch's batches: row indices ``[S, B]`` and row validity ``[S, B]`` per batch.
+
+    Like ``MLPClassifier``: each seed shuffles its own training rows with its own generator and
+    cuts them into consecutive batches of ``batch_size`` (the last one shorter). A seed with fewer
+    rows has invalid (padding) rows, or no valid row at all, in the last batches.
+    """
+    order = [rng.permutation(r) for r, rng in zip(rows, rngs, strict=True)]
+    longest = max(len(r) for r in rows)
+    batches = []
+    for start in range(0, longest, batch_size):
+        parts = [o[start : start + batch_size] for o in order]
+        width = max(len(p) for p in parts)
+        idx = np.zeros((len(rows), width), dtype=np.int64)
+        valid = np.zeros((len(rows), width), dtype=bool)
+        for s, part in enumerate(parts):
+            idx[s, : len(part)], valid[s, : len(part)] = part, True
+        batches.append((idx, valid))
+    return batches
+
+
+#: On CPU the MLPs are trained in chunks of layers whose weights, gradients and Adam moments
+#: take about this many bytes (cache locality; measured 1.5x faster per layer than all at once).
+CPU_MLP_CHUNK_BYTES = 128 << 20
+
+
+def fit_mlp_stack(
+    X: Tensor,
+    y: Tensor,
+    train: Tensor,
+    n_classes: int,
+    *,
+    seeds: Sequence[int],
+    layer_ids: Sequence[int],
+    hidden: int = 512,
+    alpha: float = 1e-4,
+    lr: float = 1e-3,
+    batch_size: int = 200,
+    max_epochs: int = 200,
+    tol: float = 1e-4,
+    n_iter_no_change: int = 10,
+    layers_per_chunk: int | None = None,
+    progress: bool = False,
+    on_epoch: Callable[[int], None] | None = None,
+) -> MLPStack:
+    """Fit one ReLU MLP (``hidden`` units) per (layer, seed), all trained together by Adam.
+
+    Each problem follows ``MLPClassifier``: batch-mean cross-entropy plus
+    ``alpha / (2 * batch) * ||weights||^2``, Glorot-uniform initialisation, Adam (its bias
+    correction), and it stops once its epoch training loss has not improved by ``tol`` for more
+    than ``n_iter_no_change`` epochs, or after ``max_epochs``. Stopped problems are frozen; a
+    layer whose seeds have all stopped leaves the batch. Initialisation depends on (seed, layer
+    id) only and the batch order on the seed only, so a layer's probe does not depend on which
+    other layers are trained with it (or on ``layers_per_chunk``).
+
+    Args:
+        X, y, train, n_classes: as in ``fit_linear_stack``.
+        seeds: one seed per row of ``train``.
+        layer_ids: one id per layer of ``X`` (the hidden-state index), used for seeding.
+        layers_per_chunk: layers trained together; None = all on a GPU, on CPU as many as fit
+            ``CPU_MLP_CHUNK_BYTES``.
+        progress: show an epoch progress bar.
+        on_epoch: called with the number of finished epochs (e.g. to update an outer bar).
+    """
+    L, N, d = X.shape
+    device = X.device
+    train = train.to(device).bool()
+    S, K = train.shape[0], n_classes
+    if len(seeds) != S or len(layer_ids) != L:
+        raise ValueError(f"need {S} seeds and {L} layer ids, got {len(seeds)} and {len(layer_ids)}")
+    y = _labels_per_seed(y.to(device), S, N)
+    _check_inputs(X, train, K, y)
+    mean, scale = standardization(X, train)
+    if layers_per_chunk is not None and layers_per_chunk < 1:
+        raise ValueError(f"layers_per_chunk must be >= 1, got {layers_per_chunk}")
+    if layers_per_chunk is None and device.type == "cpu":
+        per_layer = S * (d * hidden + hidden * n_classes) * 4 * 4  # weights, grads, 2 moments
+        layers_per_chunk = max(1, CPU_MLP_CHUNK_BYTES // per_layer)
+    step = min(L, layers_per_chunk or L)
+    trainer = _MLPTrainer(
+        y, train, K, seeds, hidden, alpha, lr, batch_size, max_epochs, tol, n_iter_no_change
+    )
+    parts = []
+    for lo in range(0, L, step):
+        part = slice(lo, min(L, lo + step))
+        Xp, mu, sd = _precondition(X[part], mean[part], scale[part])
+        parts.append(trainer.fit(Xp, mu, sd, layer_ids[part], progress, on_epoch))
+        del Xp
+    w1, b1, w2, b2, epochs = (torch.cat(t) for t in zip(*parts, strict=True))
+    return MLPStack(mean=mean, scale=scale, w1=w1, b1=b1, w2=w2, b2=b2, n_iter=epochs)
+
+
+@dataclass
+class _MLPTrainer:
+    """Batched Adam training of ``MLPClassifier``-style probes for a chunk of layers."""
+
+    y: Tensor  # [S, N]
+    train: Tensor  # [S, N] bool
+    n_classes: int
+    seeds: Sequence[int]
+    hidden: int
+    alpha: float
+    lr: float
+    batch_size: int
+    max_epochs: int
+    tol: float
+    n_iter_no_change: int
+
+    def fit(self, Xp, mu, sd, layer_ids, progress, on_epoch) -> tuple[Tensor, ...]:
+        """Train on preconditioned states ``Xp`` ``[L, N, d]``; returns w1, b1, w2, b2, epochs."""
+        from tqdm.auto import tqdm
+
+        L, _, d = Xp.shape
+        S, K, H = len(self.seeds), self.n_classes, self.hidden
+        device = Xp.device
+        y, alpha, lr, tol = self.y, self.alpha, self.lr, self.tol
+        # One generator per (seed, layer id) draws that probe's first then second layer.
+        init_rngs = [np.random.default_rng([s, 0, lay]) for lay in layer_ids for s in self.seeds]
+
+        def init(fan_in: int, fan_out: int) -> list[Tensor]:
+            ws, bs = zip(*(_glorot(rng, fan_in, fan_out) for rng in init_rngs), strict=True)
+            return [
+                torch.from_numpy(np.stack(ws)).reshape(L, S, fan_in, fan_out).to(device),
+                torch.from_numpy(np.stack(bs)).reshape(L, S, fan_out).to(device),
+            ]
+
+        params = init(d, H) + init(H, K)  # w1, b1, w2, b2, each [L, S, ...]
+        final = [p.clone() for p in params]
+        epochs_run = torch.zeros(L, S, dtype=torch.long, device=device)
+        moments = [torch.zeros_like(p) for p in params for _ in range(2)]
+        steps = torch.zeros(L, S, device=device)
+        best = torch.full((L, S), float("inf"), dtype=torch.float64, device=device)
+        stall = torch.zeros(L, S, dtype=torch.long, device=device)
+        active = torch.ones(L, S, dtype=torch.bool, device=device)
+        groups = torch.arange(L, device=device)
+        rows = [np.flatnonzero(m) for m in self.train.cpu().numpy()]
+        n_train = self.train.sum(1).to(torch.float64)
+        shuffle_rngs = [np.random.default_rng([seed, 1]) for seed in self.seeds]
+        seed_axis = torch.arange(S, device=device)[:, None]
+        beta1, beta2, eps = 0.9, 0.999, 1e-8
+
+        def retire(done: Tensor) -> None:
+            for target, p in zip(final, params, strict=True):
+                target[groups[done]] = p[done].detach()
+
+        desc = f"mlp layers {layer_ids[0]}-{layer_ids[-1]}"
+        bar = tqdm(
+            range(self.max_epochs), desc=desc, unit="epoch", leave=False, disable=not progress
+        )
+        for epoch in bar:
+            alive = active.any(1)
+            if not bool(alive.any()):
+                break
+            if int((~alive).sum()) >= max(1, len(groups) // 10):
+                retire(~alive)
+                keep = alive.nonzero().squeeze(1)
+                params = [p[keep] for p in params]
+                moments = [m[keep] for m in moments]
+                steps, best, stall, active = steps[keep], best[keep], stall[keep], active[keep]
+                Xp, mu, sd, groups = Xp[keep], mu[keep], sd[keep], groups[keep]
+            G = len(groups)
+            epochs_run[groups] += active.long()
+            epoch_loss = torch.zeros(G, S, dtype=torch.float64, device=device)
+            for idx_np, valid_np in _epoch_batches(rows, shuffle_rngs, self.batch_size):
+                idx = torch.from_numpy(idx_np).to(device)
+                valid = torch.from_numpy(valid_np).to(device).float()
+                n_valid = valid.sum(1).clamp_min(1.0)  # [S]
+                stepping = active & (valid.sum(1) > 0)  # a seed without rows here skips the step
+                w1, b1, w2, b2 = (p.requires_grad_() for p in params)
+                xb = Xp[:, idx.reshape(-1)].view(G, S, -1, d)
+                xb = (xb - mu[:, :, None]) / sd[:, :, None]
+                h = torch.relu(xb @ w1 + b1[:, :, None])
+                logits = h @ w2 + b2[:, :, None]  # [G, S, B, K]
+                ce = torch.nn.functional.cross_entropy(
+                    logits.reshape(-1, K),
+                    y[seed_axis, idx].expand(G, -1, -1).reshape(-1),
+                    reduction="none",
+                ).view(G, S, -1)
+                sq = w1.square().sum((-1, -2)) + w2.square().sum((-1, -2))
+                loss = (ce * valid).sum(-1) / n_valid + 0.5 * alpha * sq / n_valid  # [G, S]
+                grads = torch.autograd.grad(loss.sum(), params)
+                params = [p.detach() for p in params]
+                epoch_loss += loss.detach().double() * n_valid.double()
+                steps += stepping.float()
+                gain = torch.where(
+                    stepping,
+                    lr * (1 - beta2**steps).sqrt() / (1 - beta1**steps).clamp_min(1e-12),
+                    torch.zeros_like(steps),
+                )
+                for i, (p, g) in enumerate(zip(params, grads, strict=True)):
+                    m, v = moments[2 * i], moments[2 * i + 1]
+                    shape = (G, S) + (1,) * (p.dim() - 2)
+                    on = stepping.view(shape).float()
+                    m.lerp_(g, (1 - beta1) * on)  # frozen problems keep their moments
+                    v.lerp_(g.square(), (1 - beta2) * on)
+                    p.addcdiv_(m * gain.view(shape), v.sqrt().add_(eps), value=-1.0)
+            epoch_loss /= n_train
+            worse = epoch_loss > best - tol
+            stall = torch.where(active, torch.where(worse, stall + 1, 0), stall)
+            best = torch.where(active, torch.minimum(best, epoch_loss), best)
+            active &= stall <= self.n_iter_no_change
+            if on_epoch is not None:
+                on_epoch(epoch + 1)
+        bar.close()
+        retire(torch.ones(len(groups), dtype=torch.bool, device=device))
+        return (*final, epochs_run)
+
+
+def _to_tensor(X: np.ndarray) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(X, dtype=np.float32))
+
+
+class _ProbeBase(ClassifierMixin, BaseEstimator):
+    """Shared scikit-learn plumbing: label encoding, validation, predict/predict_proba."""
+
+    def _encode(self, X, y) -> tuple[np.ndarray, np.ndarray]:
+        X, y = validate_data(self, X, y, dtype=(np.float64, np.float32))
+        self.classes_, encoded = np.unique(y, return_inverse=True)
+        if len(self.classes_) < 2:
+            raise ValueError(f"need at least 2 classes to fit a probe, got {self.classes_}")
+        return X, encoded
+
+    def _stack_logits(self, X) -> Tensor:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def decision_function(self, X) -> np.ndarray:
+        """Logits ``[n, K]``."""
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=(np.float64, np.float32))
+        return self._stack_logits(X)[0, 0].cpu().numpy()
+
+    def predict_proba(self, X) -> np.ndarray:
+        logits = torch.from_numpy(self.decision_function(X))
+        return torch.softmax(logits.double(), -1).numpy()
+
+    def predict(self, X) -> np.ndarray:
+        best = self.decision_function(X).argmax(1)
+        return self.classes_[best]
+
+
+class LinearProbe(_ProbeBase):
+    """Multinomial logistic regression ``softmax(W e + b)`` (Eq. 4) on standardised features.
+
+    Same objective as ``make_pipeline(StandardScaler(), LogisticRegression(C=C))``.
+
+    Attributes:
+        classes_, mean_, scale_ (training statistics), coef_ ``[K, d]`` and intercept_ ``[K]``
+        (standardised space), n_iter_, n_features_in_.
+    """
+
+    def __init__(
+        self, C: float = 1.0, tol: float = 1e-4, max_iter: int = 1000, device: str = "cpu"
+    ):
+        self.C = C
+        self.tol = tol
+        self.max_iter = max_iter
+        self.device = device
+
+    def fit(self, X, y) -> LinearProbe:
+        X, encoded = self._encode(X, y)
+        dev = resolve_device(self.device)
+        stack = fit_linear_stack(
+            _to_tensor(X)[None].to(dev),
+            torch.from_numpy(encoded).to(dev),
+            torch.ones(1, len(encoded), dtype=torch.bool, device=dev),
+            len(self.classes_),
+            C=self.C,
+            tol=self.tol,
+            max_iter=self.max_iter,
+        )
+        self.mean_ = stack.mean[0, 0].cpu().numpy()
+        self.scale_ = stack.scale[0, 0].cpu().numpy()
+        self.coef_ = stack.coef[0, 0].cpu().numpy()
+        self.intercept_ = stack.intercept[0, 0].cpu().numpy()
+        self.n_iter_ = int(stack.n_iter[0, 0])
+        return self
+
+    def _stack_logits(self, X) -> Tensor:
+        stack = LinearStack(
+            mean=torch.from_numpy(self.mean_)[None, None],
+            scale=torch.from_numpy(self.scale_)[None, None],
+            coef=torch.from_numpy(self.coef_)[None, None],
+            intercept=torch.from_numpy(self.intercept_)[None, None],
+            n_iter=torch.tensor([[self.n_iter_]]),
+            converged=torch.tensor([[True]]),
+        )
+        return stack.decision_function(_to_tensor(X)[None])
+
+
+class MLPProbe(_ProbeBase):
+    """One hidden ReLU layer (512 units by default) on standardised features, trained by Adam.
+
+    Loss, initialisation, Adam and the stopping rule follow
+    ``MLPClassifier(hidden_layer_sizes=(512,))`` (see ``fit_mlp_stack``).
+
+    Attributes:
+        classes_, mean_, scale_, coefs_ (``[d, H]``, ``[H, K]``), intercepts_, n_iter_ (epochs),
+        n_features_in_.
+    """
+
+    def __init__(
+        self,
+        hidden: int = 512,
+        alpha: float = 1e-4,
+        lr: float = 1e-3,
+        batch_size: int = 200,
+        max_epochs: int = 200,
+        tol: float = 1e-4,
+        n_iter_no_change: int = 10,
+        random_state: int | None = None,
+        device: str = "cpu",
+    ):
+        self.hidden = hidden
+        self.alpha = alpha
+        self.lr = lr
+        self.batch_size = batch_size
+        self.max_epochs = max_epochs
+        self.tol = tol
+        self.n_iter_no_change = n_iter_no_change
+        self.random_state = random_state
+        self.device = device
+
+    def fit(self, X, y) -> MLPProbe:
+        X, encoded = self._encode(X, y)
+        dev = resolve_device(self.device)
+        stack = fit_mlp_stack(
+            _to_tensor(X)[None].to(dev),
+            torch.from_numpy(encoded).to(dev),
+            torch.ones(1, len(encoded), dtype=torch.bool, device=dev),
+            len(self.classes_),
+            seeds=[0 if self.random_state is None else int(self.random_state)],
+            layer_ids=[0],
+            hidden=self.hidden,
+            alpha=self.alpha,
+            lr=self.lr,
+            batch_size=self.batch_size,
+            max_epochs=self.max_epochs,
+            tol=self.tol,
+            n_iter_no_change=self.n_iter_no_change,
+        )
+        self.mean_ = stack.mean[0, 0].cpu().numpy()
+        self.scale_ = stack.scale[0, 0].cpu().numpy()
+        self.coefs_ = [stack.w1[0, 0].cpu().numpy(), stack.w2[0, 0].cpu().numpy()]
+        self.intercepts_ = [stack.b1[0, 0].cpu().numpy(), stack.b2[0, 0].cpu().numpy()]
+        self.n_iter_ = int(stack.n_iter[0, 0])
+        return self
+
+    def _stack_logits(self, X) -> Tensor:
+        stack = MLPStack(
+            mean=torch.from_numpy(self.mean_)[None, None],
+            scale=torch.from_numpy(self.scale_)[None, None],
+            w1=torch.from_numpy(self.coefs_[0])[None, None],
+            b1=torch.from_numpy(self.intercepts_[0])[None, None],
+            w2=torch.from_numpy(self.coefs_[1])[None, None],
+            b2=torch.from_numpy(self.intercepts_[1])[None, None],
+            n_iter=torch.tensor([[self.n_iter_]]),
+        )
+        return stack.decision_function(_to_tensor(X)[None])

@@ -1,0 +1,211 @@
+"""Benchmark: the batched sweep against a loop of scikit-learn fits on the same splits.
+
+A synthetic store the size of the paper's (n = 1360 samples, 29 hidden states, d = 2048,
+3 conditions) with planted signal: affordance class means whose strength rises and falls over
+the layers, object (image) means in ``full`` and ``image_only``, a low-rank anisotropic
+background, large per-feature offsets and a few "massive" dimensions, as in real LLM states.
+
+For every condition, layer and seed (41, 42, 43; phrase split, 952 / 408):
+* linear: ``probe sweep --probes linear`` (one batched L-BFGS per condition) against
+  ``StandardScaler`` + ``LogisticRegression(C=1)`` fitted one after another;
+* mlp: ``--probes mlp`` (Adam, all layers and seeds of a condition in one batch) against
+  ``MLPClassifier(hidden_layer_sizes=(512,))``.
+It prints the accuracy agreement and, on its last line, both times and the ratios.
+
+Run (a few minutes for the linear part; the MLP loop takes long on 2 cores, see --sklearn-mlp):
+
+    .venv/bin/python tests/benchmarks/bench_sweep.py [--skip-mlp] [--sklearn-mlp-layers 0,14,28]
+
+``--sklearn-mlp-layers`` fits the ``MLPClassifier`` loop on those layers only and scales its
+time to all 29 (stated in the output); accuracy is compared on those layers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+N_STATES, D, IMAGES, SEEDS = 29, 2048, 4, (41, 42, 43)
+CONDITIONS = ("full", "instruction_only", "image_only")
+
+
+def make_index():
+    from affprobe.taxonomy import AFFORDANCE_IDS, PAIRS
+
+    rows = []
+    for obj, aff in PAIRS:
+        for k in range(10):
+            for im in range(IMAGES):
+                rows.append(
+                    dict(
+                        sample_id=f"{obj}/{aff}/{k}/{im}",
+                        instruction_id=f"{obj}/{aff}/{k}",
+                        phrasing=k,
+                        object=obj,
+                        affordance=aff,
+                        affordance_id=AFFORDANCE_IDS[aff],
+                        image_path=f"images/{obj}_{im}.png",
+                        instruction=f"instruction {k} for {obj} ({aff})",
+                    )
+                )
+    return pd.DataFrame(rows)
+
+
+def make_states(index: pd.DataFrame, condition: str, seed: int) -> np.ndarray:
+    """``[N, 29, 2048]`` float32 states with a planted, layer-dependent signal."""
+    rng = np.random.default_rng(seed)
+    n = len(index)
+    y = index["affordance_id"].to_numpy() - 1
+    obj = pd.factorize(index["object"])[0]
+    phrase = pd.factorize(index["instruction_id"])[0]
+    text_gain = {"full": 1.0, "instruction_only": 1.0, "image_only": 0.0}[condition]
+    image_gain = {"full": 1.0, "instruction_only": 0.0, "image_only": 1.0}[condition]
+    rank = 64
+    basis = rng.normal(size=(rank, D)).astype(np.float32) / np.sqrt(rank)
+    spectrum = (3.0 / np.arange(1, rank + 1) ** 0.5).astype(np.float32)
+    offsets = rng.normal(scale=5.0, size=D).astype(np.float32)
+    offsets[:4] = 300.0  # massive activations
+    states = np.empty((n, N_STATES, D), np.float32)
+    for layer in range(N_STATES):
+        depth = layer / (N_STATES - 1)
+        strength = 0.25 * np.exp(-((depth - 0.5) ** 2) / 0.08)  # peaks mid-stack
+        background = (rng.normal(size=(n, rank)).astype(np.float32) * spectrum) @ basis
+        x = background + rng.normal(size=(n, D)).astype(np.float32) + offsets
+        x += text_gain * strength * rng.normal(size=(7, D)).astype(np.float32)[y]
+        x += text_gain * 0.5 * rng.normal(size=(phrase.max() + 1, D)).astype(np.float32)[phrase]
+        x += image_gain * 0.6 * strength * rng.normal(size=(17, D)).astype(np.float32)[obj]
+        states[:, layer] = x
+    return states
+
+
+def sklearn_loop(
+    store, kind: str, layers: list[int], splits, threads: int
+) -> tuple[float, np.ndarray]:
+    """Seconds and accuracies ``[conditions, layers, seeds]`` of one fit after another."""
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.neural_network import MLPClassifier
+    from sklearn.preprocessing import StandardScaler
+    from threadpoolctl import threadpool_limits
+
+    y = store.index["affordance_id"].to_numpy()
+    acc = np.zeros((len(CONDITIONS), len(layers), len(SEEDS)))
+    elapsed = 0.0
+    for ci, condition in enumerate(CONDITIONS):
+        states = store.states(condition)
+        start = time.perf_counter()
+        for li, layer in enumerate(layers):
+            for si, (train, test) in enumerate(splits):
+                scaler = StandardScaler().fit(states[train, layer])
+                Xtr, Xte = (
+                    scaler.transform(states[train, layer]),
+                    scaler.transform(states[test, layer]),
+                )
+                if kind == "linear":
+                    model = LogisticRegression(C=1.0, max_iter=1000)
+                else:
+                    model = MLPClassifier(hidden_layer_sizes=(512,), random_state=SEEDS[si])
+                with warnings.catch_warnings(), threadpool_limits(threads):
+                    warnings.simplefilter("ignore", ConvergenceWarning)
+                    model.fit(Xtr, y[train])
+                acc[ci, li, si] = model.score(Xte, y[test])
+        elapsed += time.perf_counter() - start
+    return elapsed, acc
+
+
+def ours(store, kind: str, out: Path, threads: int) -> tuple[float, np.ndarray, dict]:
+    import json
+
+    from probing.sweep import SweepConfig, sweep
+
+    start = time.perf_counter()
+    config = SweepConfig(probes=(kind,), seeds=SEEDS, threads=threads)
+    result = sweep([store], out, config, progress=False)
+    elapsed = time.perf_counter() - start
+    acc = result.results[result.results.metric == "accuracy"]
+    table = acc.pivot_table(index=["condition", "layer"], columns="seed", values="value")
+    values = np.stack([table.loc[c].to_numpy() for c in CONDITIONS])  # [conditions, layers, seeds]
+    iterations = json.loads((out / "run.json").read_text())["iterations"]
+    return elapsed, values, iterations
+
+
+def agreement(a: np.ndarray, b: np.ndarray) -> str:
+    gap = 100 * np.abs(a.mean(-1) - b.mean(-1))  # per condition and layer, seed means
+    return f"mean |gap| {gap.mean():.2f} pts, max {gap.max():.2f} pts (per-layer seed means)"
+
+
+def main() -> None:
+    import torch
+
+    from probing.store import open_store, save_store
+    from prompts.splits import split_samples
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip-mlp", action="store_true")
+    parser.add_argument("--sklearn-mlp-layers", default="all", metavar="LIST")
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="threads for both sides (torch for ours, BLAS for sklearn); default: 1 on machines "
+        "with 2 cores or fewer (the sweep's own default), else all",
+    )
+    args = parser.parse_args()
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_sweep_"))
+    cpus = os.cpu_count() or 1
+    threads = args.threads or (1 if cpus <= 2 else torch.get_num_threads())
+    print(f"threads {threads} (both sides), cpus {cpus}, load {os.getloadavg()}, workdir {work}")
+
+    index = make_index()
+    start = time.perf_counter()
+    if (work / "store" / "manifest.json").exists():  # same generator and seeds: reuse
+        store = open_store(work / "store")
+    else:
+        states = {c: make_states(index, c, seed=i) for i, c in enumerate(CONDITIONS)}
+        manifest = dict(model="synthetic", prompt_set_hash="bench", image_set_hash="bench")
+        store = save_store(work / "store", {**manifest, "num_layers": N_STATES}, index, states)
+        del states
+    print(
+        f"store: {len(index)} x {N_STATES} x {D} x {len(CONDITIONS)} conditions, "
+        f"ready in {time.perf_counter() - start:.0f} s"
+    )
+    splits = [split_samples(index, seed, "phrase") for seed in SEEDS]
+    layers = list(range(N_STATES))
+
+    t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
+    print(f"linear, ours: {t_ours:.1f} s; L-BFGS iterations {iters}")
+    t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, threads)
+    print(f"linear, sklearn loop ({len(CONDITIONS) * N_STATES * len(SEEDS)} fits): {t_sk:.1f} s")
+    print(f"linear accuracy agreement: {agreement(acc_ours, acc_sk)}")
+    summary = f"linear: ours {t_ours:.1f} s vs sklearn {t_sk:.1f} s ({t_sk / t_ours:.1f}x)"
+
+    if not args.skip_mlp:
+        m_ours, macc_ours, miters = ours(store, "mlp", work / "mlp", threads)
+        print(f"mlp, ours: {m_ours:.1f} s; epochs {miters}")
+        sk_layers = (
+            layers
+            if args.sklearn_mlp_layers == "all"
+            else [int(x) for x in args.sklearn_mlp_layers.split(",")]
+        )
+        m_sk, macc_sk = sklearn_loop(store, "mlp", sk_layers, splits, threads)
+        scale = N_STATES / len(sk_layers)
+        note = "" if scale == 1 else f" (measured on layers {sk_layers}, x{scale:.2f} for all)"
+        m_sk *= scale
+        print(f"mlp, sklearn loop: {m_sk:.1f} s{note}")
+        print(f"mlp accuracy agreement: {agreement(macc_ours[:, sk_layers], macc_sk)}")
+        summary += f" | mlp: ours {m_ours:.1f} s vs sklearn {m_sk:.1f} s ({m_sk / m_ours:.1f}x)"
+    print(f"load at the end {os.getloadavg()}")
+    print(summary)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""The demo end to end (shrunk: 2 images per category, 2 seeds, a small MLP), and the probes
+against scikit-learn on a store of the tiny model."""
+
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.linear_model import LogisticRegression
+from sklearn.neural_network import MLPClassifier
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+from probing.pipeline import DEMO_NOTE, demo, demo_config
+from probing.probes import fit_mlp_stack
+from probing.store import open_store
+from probing.sweep import MLPSettings
+from prompts.splits import split_samples
+
+SEEDS = (41, 42)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One thread: the machine running the suite is shared, and torch's OpenMP threads stall
+    when a core is busy (measured up to 10x slower); results do not depend on it."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    config = demo_config(
+        out,
+        per_category=2,
+        seeds=SEEDS,
+        mlp=MLPSettings(hidden=32, lr=0.01, max_epochs=10),
+        bootstrap=100,
+        permutations=100,
+    )
+    return out, demo(out, config=config, progress=False)
+
+
+def test_demo_writes_a_report_that_opens_with_its_plots(demo_run):
+    out, path = demo_run
+    assert path == out / "REPORT.md"
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    assert lines[1].startswith("![") and lines[1].endswith("(accuracy_by_layer.png)")
+    assert lines[2].endswith("(delta_by_layer.png)")
+    assert DEMO_NOTE in path.read_text()
+    assert (out / "accuracy_by_layer.png").stat().st_size > 10_000
+    results = pd.read_csv(out / "sweep" / "results.csv")
+    assert set(results["model"]) == {"tiny", "tiny-control"}
+    assert set(results["condition"]) == {"full", "instruction_only", "image_only"}
+    assert set(results["probe"]) == {"linear", "mlp"}
+    assert set(results["seed"]) == set(SEEDS)
+    n_states = open_store(out / "stores" / "tiny").states("full").shape[1]
+    assert sorted(results["layer"].unique()) == list(range(n_states))
+    delta = pd.read_csv(out / "sweep" / "delta.csv")
+    assert len(delta) == 2 * 2 * n_states  # models x probes x layers
+
+
+def splits(index):
+    return [split_samples(index, seed, "phrase") for seed in SEEDS]
+
+
+def test_linear_probe_matches_logistic_regression_on_the_tiny_store(demo_run):
+    out, _ = demo_run
+    store = open_store(out / "stores" / "tiny")
+    results = pd.read_csv(out / "sweep" / "results.csv")
+    ours = results[
+        (results.model == "tiny") & (results.probe == "linear") & (results.metric == "accuracy")
+    ]
+    ours = ours.set_index(["condition", "layer", "seed"])["value"]
+    y = store.index["affordance_id"].to_numpy()
+    gaps = []
+    for condition in ("full", "instruction_only", "image_only"):
+        states = store.states(condition)
+        for layer in range(states.shape[1]):
+            ref, mine = [], []
+            for seed, (train, test) in zip(SEEDS, splits(store.index), strict=True):
+                scaler = StandardScaler().fit(states[train, layer])
+                with threadpool_limits(1):
+                    lr = LogisticRegression(max_iter=5000).fit(
+                        scaler.transform(states[train, layer]), y[train]
+                    )
+                ref.append(lr.score(scaler.transform(states[test, layer]), y[test]))
+                mine.append(ours[(condition, layer, seed)])
+            gaps.append(abs(np.mean(mine) - np.mean(ref)))
+    assert 100 * np.mean(gaps) <= 1.5, gaps
+
+
+def test_mlp_probe_matches_mlpclassifier_on_the_tiny_store(demo_run):
+    """Default MLP settings (512 units) on the tiny model's full-condition states."""
+    out, _ = demo_run
+    store = open_store(out / "stores" / "tiny")
+    states = store.states("full")
+    layers = list(range(1, states.shape[1]))  # layer 0 is the same token everywhere
+    ids = store.index["affordance_id"].to_numpy()
+    y = np.searchsorted(np.unique(ids), ids)
+    (tr1, te1), (tr2, te2) = splits(store.index)
+    X = torch.from_numpy(np.ascontiguousarray(states[:, layers].transpose(1, 0, 2)))
+    stack = fit_mlp_stack(
+        X,
+        torch.from_numpy(y),
+        torch.from_numpy(np.stack([tr1, tr2])),
+        7,
+        seeds=SEEDS,
+        layer_ids=layers,
+    )
+    pred = stack.predict(X).numpy()
+    gaps = []
+    for li, layer in enumerate(layers):
+        ref, mine = [], []
+        for si, (train, test) in enumerate(((tr1, te1), (tr2, te2))):
+            scaler = StandardScaler().fit(states[train, layer])
+            with threadpool_limits(1), warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                mlp = MLPClassifier(hidden_layer_sizes=(512,), random_state=si).fit(
+                    scaler.transform(states[train, layer]), y[train]
+                )
+            ref.append(mlp.score(scaler.transform(states[test, layer]), y[test]))
+            mine.append(np.mean(pred[li, si, test] == y[test]))
+        gaps.append(abs(np.mean(mine) - np.mean(ref)))
+    assert 100 * np.mean(gaps) <= 1.5, gaps

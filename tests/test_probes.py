@@ -1,0 +1,176 @@
+"""Probes against scikit-learn: same objective, same solutions, same accuracies; estimator API."""
+
+import numpy as np
+import pytest
+import torch
+from sklearn.base import clone
+from sklearn.exceptions import NotFittedError
+from sklearn.linear_model import LogisticRegression
+from sklearn.model_selection import cross_val_score
+from sklearn.neural_network import MLPClassifier
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+from probing.probes import LinearProbe, MLPProbe, fit_linear_stack, fit_mlp_stack
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One thread: the machine running the suite is shared, and torch's OpenMP threads stall
+    when a core is busy (measured up to 10x slower); results do not depend on it."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def planted(n=420, d=12, k=4, strength=1.2, seed=0):
+    """Gaussian classes with large per-feature offsets and scales (standardisation matters)."""
+    rng = np.random.default_rng(seed)
+    y = rng.integers(0, k, n)
+    X = rng.normal(size=(n, d)) + strength * rng.normal(size=(k, d))[y]
+    X = X * rng.uniform(0.01, 100, d) + rng.uniform(-1e3, 1e3, d)
+    return X, y
+
+
+def sklearn_linear(X, y, C=1.0):
+    return make_pipeline(StandardScaler(), LogisticRegression(C=C, tol=1e-10, max_iter=10000)).fit(
+        X, y
+    )
+
+
+@pytest.mark.parametrize("C", [1.0, 0.05])
+def test_linear_probe_solves_sklearns_objective(C):
+    X, y = planted()
+    ours = LinearProbe(C=C, tol=1e-6).fit(X[:300], y[:300])
+    ref = sklearn_linear(X[:300], y[:300], C)
+    lr = ref[-1]
+    # Same training statistics, coefficients and intercepts (multinomial, L2 on W only).
+    np.testing.assert_allclose(ours.mean_, ref[0].mean_, rtol=1e-6)  # float32 input
+    np.testing.assert_allclose(ours.scale_, ref[0].scale_, rtol=1e-6)
+    scale = np.abs(lr.coef_).max()
+    assert np.abs(ours.coef_ - lr.coef_).max() < 2e-3 * scale
+    # Intercepts are identified up to a constant shift (softmax); compare centred.
+    centred = lambda b: b - b.mean()  # noqa: E731
+    assert np.abs(centred(ours.intercept_) - centred(lr.intercept_)).max() < 2e-3 * scale
+    np.testing.assert_allclose(ours.predict_proba(X[300:]), ref.predict_proba(X[300:]), atol=2e-3)
+    assert (ours.predict(X[300:]) == ref.predict(X[300:])).mean() >= 0.99
+
+
+def test_batched_linear_equals_separate_fits():
+    """Every (layer, seed) problem of a stack is the problem fitted alone."""
+    rng = np.random.default_rng(1)
+    X = np.stack([planted(seed=s)[0] for s in range(3)])  # [L=3, N, d]
+    y = planted()[1]
+    train = rng.random((2, X.shape[1])) < 0.7  # [S=2, N], different rows per seed
+    stack = fit_linear_stack(
+        torch.from_numpy(X).float(), torch.from_numpy(y), torch.from_numpy(train), 4, tol=1e-5
+    )
+    assert bool(stack.converged.all())
+    for layer in range(3):
+        for seed in range(2):
+            alone = sklearn_linear(X[layer][train[seed]], y[train[seed]])[-1]
+            coef = stack.coef[layer, seed].numpy()
+            assert np.abs(coef - alone.coef_).max() < 3e-3 * np.abs(alone.coef_).max()
+    pred = stack.predict(torch.from_numpy(X).float())
+    assert pred.shape == (3, 2, X.shape[1])
+
+
+def test_training_statistics_ignore_test_rows():
+    X, y = planted()
+    train = np.zeros(len(y), bool)
+    train[:300] = True
+    stack = fit_linear_stack(
+        torch.from_numpy(X[None]).float(), torch.from_numpy(y), torch.from_numpy(train[None]), 4
+    )
+    X_wild = X.copy()
+    X_wild[300:] = X_wild[300:] * 1000 + 5e4  # only test rows change
+    wild = fit_linear_stack(
+        torch.from_numpy(X_wild[None]).float(),
+        torch.from_numpy(y),
+        torch.from_numpy(train[None]),
+        4,
+    )
+    torch.testing.assert_close(stack.mean, wild.mean)
+    torch.testing.assert_close(stack.scale, wild.scale)
+    torch.testing.assert_close(stack.coef, wild.coef, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+def test_mlp_matches_mlpclassifier_accuracy():
+    """Same loss, init scheme, Adam and stopping rule: test accuracy within 1.5 points on average
+    over 3 problems of different difficulty (2 seeds each)."""
+    gaps = []
+    for strength, seed in ((0.25, 0), (0.4, 1), (0.6, 2)):
+        X, y = planted(n=700, d=16, k=5, strength=strength, seed=seed)
+        Xs = StandardScaler().fit(X[:500]).transform(X)
+        ours, ref = [], []
+        for rs in (0, 1):
+            ours.append(MLPProbe(random_state=rs).fit(X[:500], y[:500]).score(X[500:], y[500:]))
+            with threadpool_limits(1):
+                sk = MLPClassifier(hidden_layer_sizes=(512,), random_state=rs).fit(
+                    Xs[:500], y[:500]
+                )
+            ref.append(sk.score(Xs[500:], y[500:]))
+        gaps.append(abs(np.mean(ours) - np.mean(ref)))
+    assert 100 * np.mean(gaps) <= 1.5, gaps
+
+
+def test_mlp_stack_seeding_is_per_layer_and_seed():
+    """A layer's probe is the same whether trained alone or next to other layers; seeds differ."""
+    X, y = planted(n=300, d=8)
+    X2 = np.stack([X, planted(n=300, d=8, seed=5)[0]])
+    train = torch.ones(2, 300, dtype=torch.bool)
+    kw = dict(hidden=32, max_epochs=5)
+    both = fit_mlp_stack(
+        torch.from_numpy(X2).float(),
+        torch.from_numpy(y),
+        train,
+        4,
+        seeds=[7, 8],
+        layer_ids=[3, 9],
+        **kw,
+    )
+    alone = fit_mlp_stack(
+        torch.from_numpy(X2[1:]).float(),
+        torch.from_numpy(y),
+        train[:1],
+        4,
+        seeds=[7],
+        layer_ids=[9],
+        **kw,
+    )
+    torch.testing.assert_close(both.w1[1, 0], alone.w1[0, 0])
+    assert not torch.allclose(both.w1[1, 0], both.w1[1, 1])
+
+
+def test_estimators_follow_the_sklearn_api():
+    X, y = planted(n=240)
+    labels = np.array(["grasp", "cut", "scoop", "pound"])[y]
+    probe = LinearProbe()
+    with pytest.raises(NotFittedError):
+        probe.predict(X)
+    assert probe.fit(X, labels) is probe
+    assert set(probe.predict(X)) <= set(labels)
+    assert probe.predict_proba(X).shape == (240, 4)
+    np.testing.assert_allclose(probe.predict_proba(X).sum(1), 1.0, rtol=1e-6)
+    assert clone(probe).get_params() == probe.get_params()
+    scores = cross_val_score(LinearProbe(C=0.5), X, y, cv=3)
+    assert scores.shape == (3,) and scores.min() > 0.5
+    mlp = MLPProbe(hidden=16, max_epochs=3, random_state=0).fit(X, labels)
+    again = MLPProbe(hidden=16, max_epochs=3, random_state=0).fit(X, labels)
+    np.testing.assert_array_equal(mlp.coefs_[0], again.coefs_[0])
+    assert mlp.n_features_in_ == X.shape[1]
+
+
+def test_bad_inputs_are_refused():
+    X, y = planted(n=50)
+    with pytest.raises(ValueError, match="at least 2 classes"):
+        LinearProbe().fit(X, np.zeros(50, int))
+    with pytest.raises(ValueError):
+        LinearProbe().fit(np.where(np.eye(50, 12) > 0, np.nan, X), y)
+    with pytest.raises(ValueError, match="no training rows"):
+        fit_linear_stack(
+            torch.zeros(1, 10, 3), torch.zeros(10, dtype=torch.long), torch.zeros(1, 10).bool(), 2
+        )

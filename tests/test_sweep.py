@@ -1,0 +1,337 @@
+"""The sweep on synthetic stores with planted signal; statistics against scipy; bad input."""
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+from sklearn.metrics import f1_score
+
+from affprobe.taxonomy import AFFORDANCE_IDS, PAIRS
+from probing.stats import (
+    control_labels,
+    macro_f1,
+    paired_bootstrap_ci,
+    paired_permutation_pvalue,
+)
+from probing.store import save_store
+from probing.sweep import MLPSettings, SweepConfig, parse_layers, sweep
+from prompts.splits import held_out_phrasings
+
+N_STATES, D = 5, 16  # hidden states 0..4
+FAST_MLP = MLPSettings(hidden=32, lr=0.01, max_epochs=20)
+
+
+def make_index(n_images=2, keep=None):
+    """The real sample layout: 34 pairs x 10 phrasings x ``n_images`` images."""
+    rows = []
+    for obj, aff in PAIRS:
+        for k in range(10):
+            if keep is not None and not keep(obj, aff, k):
+                continue
+            for im in range(n_images):
+                rows.append(
+                    dict(
+                        sample_id=f"{obj}/{aff}/{k}/{im}",
+                        instruction_id=f"{obj}/{aff}/{k}",
+                        phrasing=k,
+                        object=obj,
+                        affordance=aff,
+                        affordance_id=AFFORDANCE_IDS[aff],
+                        image_path=f"images/{obj}_{im}.png",
+                        instruction=f"an instruction about {obj} number {k}",
+                    )
+                )
+    return pd.DataFrame(rows)
+
+
+def encode(index, plan, seed):
+    """States ``[N, 5, D]``: unit noise, except at layer ``l`` the label mapped by ``plan[l]``.
+
+    ``plan[l]`` maps affordance names to a code; each code gets a random mean of norm ~6 plus
+    little noise (std 0.05), so the code is linearly decodable at that layer and only there, and
+    samples sharing a code are near-duplicates a probe cannot tell apart.
+    """
+    rng = np.random.default_rng(seed)
+    states = rng.normal(size=(len(index), N_STATES, D)).astype(np.float32)
+    for layer, mapping in plan.items():
+        codes = index["affordance"].map(mapping).to_numpy()
+        means = rng.normal(size=(max(mapping.values()) + 1, D)) * 6 / np.sqrt(D)
+        states[:, layer] = (means[codes] + 0.05 * states[:, layer]).astype(np.float32)
+    return states
+
+
+IDENTITY = {a: AFFORDANCE_IDS[a] for a in AFFORDANCE_IDS}
+#: scoop and support share one code: the probe can only answer the more frequent (scoop).
+MERGED = {**IDENTITY, "support": IDENTITY["scoop"]}
+
+
+def planted_store(path, model="A", full=None, text=None, image=None, **manifest):
+    index = make_index()
+    states = {
+        "full": encode(index, full if full is not None else {1: IDENTITY, 3: IDENTITY}, 1),
+        "instruction_only": encode(
+            index, text if text is not None else {1: IDENTITY, 3: MERGED}, 2
+        ),
+        "image_only": encode(index, image or {}, 3),
+    }
+    info = dict(model=model, prompt_set_hash="p1", image_set_hash="i1", num_layers=N_STATES)
+    return save_store(path, {**info, **manifest}, index, states)
+
+
+@pytest.fixture(scope="module")
+def store_a(tmp_path_factory):
+    return planted_store(tmp_path_factory.mktemp("a"))
+
+
+@pytest.fixture(scope="module")
+def swept(store_a, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    config = SweepConfig(
+        probes=("linear", "mlp"), seeds=(41, 42), mlp=FAST_MLP, bootstrap=300, permutations=300
+    )
+    return sweep([store_a], out, config, progress=False), store_a
+
+
+def accuracy(summary, condition, probe="linear"):
+    rows = summary[
+        (summary.condition == condition) & (summary.probe == probe) & (summary.metric == "accuracy")
+    ]
+    return rows.set_index("layer")["mean"]
+
+
+def test_sweep_finds_exactly_the_planted_layers(swept):
+    result, _ = swept
+    for probe in ("linear", "mlp"):
+        acc = accuracy(result.summary, "full", probe)
+        majority = result.summary.query("metric == 'chance_majority'")["mean"].max()
+        found = set(acc[acc > majority + 0.2].index)
+        assert found == {1, 3}, (probe, acc.to_dict())
+        assert acc[[1, 3]].min() > 0.95
+        assert acc[[0, 2, 4]].max() < majority + 0.1
+        image = accuracy(result.summary, "image_only", probe)
+        assert image.max() < majority + 0.1
+
+
+def test_delta_sign_and_size_follow_the_planted_difference(swept):
+    result, store = swept
+    index = store.index
+    delta = result.delta[result.delta.probe == "linear"].set_index("layer")
+    # Layer 3: instruction_only cannot tell support from scoop, so it misses exactly the test
+    # items labelled support; Delta is their share of the test set (per seed, then averaged).
+    expected = np.mean([support_share(index, seed) for seed in (41, 42)])
+    assert delta.loc[3, "mean"] == pytest.approx(expected, abs=0.005)  # 1 test item = 0.0049
+    assert delta.loc[3, "ci_low"] > 0 and delta.loc[3, "p_value"] < 0.01
+    # Layer 1 carries the same signal in both conditions: no difference.
+    assert (
+        abs(delta.loc[1, "mean"]) < 0.015 and delta.loc[1, "ci_low"] <= 0 <= delta.loc[1, "ci_high"]
+    )
+
+
+def support_share(index, seed):
+    """Share of the seed's test items (held-out phrasings, computed here) labelled support."""
+    held = held_out_phrasings(seed)
+    keys = index[["object", "affordance", "phrasing"]].itertuples(index=False)
+    test = np.array([k in held[(o, a)] for o, a, k in keys])
+    return np.mean(index["affordance"].to_numpy()[test] == "support")
+
+
+def test_negative_delta_when_instruction_beats_full(tmp_path):
+    store = planted_store(tmp_path / "neg", full={3: MERGED}, text={3: IDENTITY})
+    result = sweep(
+        [store],
+        None,
+        SweepConfig(seeds=(41,), layers="3", bootstrap=200, permutations=200),
+        progress=False,
+    )
+    row = result.delta.iloc[0]
+    assert row["mean"] == pytest.approx(-support_share(store.index, 41), abs=0.005)
+    assert row["ci_high"] < 0
+
+
+def test_tables_are_consistent_and_byte_identical(swept, tmp_path):
+    result, store = swept
+    res = result.results
+    assert list(res.columns) == ["model", "condition", "layer", "probe", "seed", "metric", "value"]
+    assert set(res.metric) == {
+        "accuracy",
+        "macro_f1",
+        "n_train",
+        "n_test",
+        "chance_uniform",
+        "chance_majority",
+    }
+    n = res[res.metric.isin(["n_train", "n_test"])].pivot_table(
+        index=["condition", "layer", "probe", "seed"], columns="metric", values="value"
+    )
+    assert set(n["n_train"]) == {476} and set(n["n_test"]) == {204}  # 7 of 10 phrasings train
+    # summary: mean and sample std over seeds, every seed kept.
+    acc = res[res.metric == "accuracy"]
+    ref = acc.groupby(["condition", "layer", "probe"])["value"].agg(["mean", "std"])
+    mine = result.summary[result.summary.metric == "accuracy"].set_index(
+        ["condition", "layer", "probe"]
+    )
+    np.testing.assert_allclose(mine.loc[ref.index, "mean"], ref["mean"], atol=1e-9)
+    np.testing.assert_allclose(mine.loc[ref.index, "std"], ref["std"], atol=1e-9)
+    assert {"seed_41", "seed_42"} <= set(mine.columns)
+    # delta = full - instruction_only, per seed.
+    wide = acc.pivot_table(index=["probe", "layer", "seed"], columns="condition", values="value")
+    d = result.delta.set_index(["probe", "layer"])
+    for (probe, layer, seed), row in wide.iterrows():
+        assert d.loc[(probe, layer), f"seed_{seed}"] == pytest.approx(
+            row["full"] - row["instruction_only"], abs=1e-9
+        )
+    # Same inputs and seeds: byte-identical CSVs.
+    config = SweepConfig(
+        probes=("linear", "mlp"), seeds=(41, 42), mlp=FAST_MLP, bootstrap=300, permutations=300
+    )
+    again = sweep([store], tmp_path, config, progress=False)
+    for name in ("results.csv", "summary.csv", "delta.csv"):
+        assert (again.out / name).read_bytes() == (result.out / name).read_bytes(), name
+    run = (result.out / "run.json").read_text()
+    assert '"split": "phrase"' in run and '"prompt_set_hash": "p1"' in run
+
+
+def test_seed_changes_the_split(store_a):
+    a = sweep(
+        [store_a],
+        None,
+        SweepConfig(seeds=(41,), layers="0", bootstrap=0, permutations=0),
+        progress=False,
+    )
+    b = sweep(
+        [store_a],
+        None,
+        SweepConfig(seeds=(7,), layers="0", bootstrap=0, permutations=0),
+        progress=False,
+    )
+    assert a.results["value"].tolist() != b.results["value"].tolist()
+
+
+def test_instance_split_holds_out_images(store_a):
+    result = sweep(
+        [store_a],
+        None,
+        SweepConfig(split="instance", seeds=(41,), layers="1", bootstrap=0, permutations=0),
+        progress=False,
+    )
+    sizes = result.results.set_index("metric")["value"]
+    assert sizes["n_train"].iloc[0] == 340 and sizes["n_test"].iloc[0] == 340  # 1 of 2 images
+
+
+def test_two_models_and_control_task(store_a, tmp_path):
+    b = planted_store(tmp_path / "b", model="B", full={2: IDENTITY}, text={2: IDENTITY})
+    result = sweep(
+        [store_a, b],
+        None,
+        SweepConfig(seeds=(41,), layers="2:3", control_task=True, bootstrap=0, permutations=0),
+        progress=False,
+    )
+    acc = result.summary[
+        (result.summary.metric == "accuracy") & (result.summary.condition == "full")
+    ]
+    assert acc.set_index(["model", "layer"])["mean"].loc[("B", 2)] > 0.95
+    assert acc.set_index(["model", "layer"])["mean"].loc[("A", 3)] > 0.95
+    assert result.delta["p_value"].isna().all()  # permutations=0 skips the test
+    res = result.results.set_index(["model", "condition", "layer", "probe", "seed", "metric"])
+    sel = res.xs("selectivity", level="metric")["value"]
+    acc_all = res.xs("accuracy", level="metric")["value"]
+    ctrl = res.xs("control_accuracy", level="metric")["value"]
+    np.testing.assert_allclose(sel, acc_all - ctrl, atol=1e-12)
+    # Phrase split: test instructions are unseen, so their random labels cannot be learned.
+    majority = res.xs("chance_majority", level="metric")["value"]
+    assert (ctrl <= majority + 0.15).all()
+
+
+def test_control_labels_are_a_fixed_random_relabelling_of_instructions():
+    index = make_index()
+    y = index["affordance_id"].to_numpy()
+    c = control_labels(index, y, seed=41)
+    per_instruction = pd.Series(c).groupby(index["instruction_id"]).nunique()
+    assert (per_instruction == 1).all()
+    first = index.drop_duplicates("instruction_id").index
+    assert sorted(c[first]) == sorted(y[first])  # same label frequencies over instructions
+    assert np.mean(c == y) < 0.6
+    assert not np.array_equal(c, control_labels(index, y, seed=42))
+
+
+def test_bootstrap_interval_matches_scipy():
+    rng = np.random.default_rng(0)
+    d = rng.choice([-1.0, 0.0, 0.0, 1.0, 1.0], size=300)
+    low, high = paired_bootstrap_ci([d[None]], 4000, np.random.default_rng(1))
+    ref = sps.bootstrap(
+        (d,), np.mean, n_resamples=4000, method="percentile", random_state=np.random.default_rng(2)
+    ).confidence_interval
+    assert low[0] == pytest.approx(ref.low, abs=0.01)
+    assert high[0] == pytest.approx(ref.high, abs=0.01)
+
+
+def test_permutation_pvalue_matches_the_exact_sign_flip_test():
+    d = np.array([1.0, 1.0, 0.0, 1.0, -1.0, 1.0, 1.0, 0.0, 1.0, 1.0, -1.0, 1.0])
+    exact = np.mean(
+        [
+            abs(np.mean(d * s)) >= abs(d.mean()) - 1e-12
+            for s in itertools.product([-1, 1], repeat=len(d))
+        ]
+    )
+    ref = sps.permutation_test((d,), np.mean, permutation_type="samples", n_resamples=np.inf).pvalue
+    assert exact == pytest.approx(ref)
+    p = paired_permutation_pvalue([d[None]], 20000, np.random.default_rng(0))
+    assert p[0] == pytest.approx(exact, abs=0.01)
+
+
+def test_parse_layers():
+    assert parse_layers("all", 5) == [0, 1, 2, 3, 4]
+    assert parse_layers("last", 5) == [4]
+    assert parse_layers("3,0,3", 5) == [0, 3]
+    assert parse_layers("1:3", 5) == [1, 2, 3]
+    with pytest.raises(ValueError, match="layer 5 is out of range.*0..4"):
+        parse_layers("0,5", 5)
+    with pytest.raises(ValueError, match="empty layer range"):
+        parse_layers("3:1", 5)
+    with pytest.raises(ValueError, match="bad layer spec"):
+        parse_layers("top", 5)
+
+
+def test_mixed_stores_are_refused(store_a, tmp_path):
+    config = SweepConfig(seeds=(41,), layers="1")
+    other_prompts = planted_store(tmp_path / "p", model="B", prompt_set_hash="p2")
+    with pytest.raises(ValueError, match="different prompt sets"):
+        sweep([store_a, other_prompts], None, config, progress=False)
+    other_images = planted_store(tmp_path / "i", model="C", image_set_hash="i2")
+    with pytest.raises(ValueError, match="different image sets"):
+        sweep([store_a, other_images], None, config, progress=False)
+    same_model = planted_store(tmp_path / "m", model="A")
+    with pytest.raises(ValueError, match="both of model 'A'"):
+        sweep([store_a, same_model], None, config, progress=False)
+
+
+def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
+    index = make_index()
+    bad = encode(index, {}, 0)
+    bad[7, 2, 3] = np.nan
+    info = dict(model="nan", prompt_set_hash="p1", image_set_hash="i1")
+    save_store(tmp_path / "nan", info, index, {"full": bad})
+    with pytest.raises(ValueError, match=r"full.safetensors has NaN or infinite.*layer 2"):
+        sweep([tmp_path / "nan"], None, SweepConfig(seeds=(41,)), progress=False)
+    bad[7, 2, 3] = np.inf
+    save_store(tmp_path / "inf", info, index, {"full": bad})
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        sweep([tmp_path / "inf"], None, SweepConfig(seeds=(41,)), progress=False)
+    with pytest.raises(ValueError, match="layer 9 is out of range"):
+        sweep([store_a], None, SweepConfig(layers="9"), progress=False)
+    # Keep, for the two support pairs, only the phrasings seed 41 holds out: no training rows.
+    held = held_out_phrasings(41)
+    index = make_index(keep=lambda o, a, k: a != "support" or k in held[(o, a)])
+    save_store(tmp_path / "split", info, index, {"full": encode(index, {}, 0)})
+    with pytest.raises(ValueError, match="support.*without training samples"):
+        sweep([tmp_path / "split"], None, SweepConfig(seeds=(41,)), progress=False)
+
+
+def test_macro_f1_is_sklearns():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        y = rng.integers(0, 7, 60)
+        p = np.where(rng.random(60) < 0.5, y, rng.integers(0, 6, 60))
+        assert macro_f1(y, p) == pytest.approx(f1_score(y, p, average="macro", zero_division=0))
