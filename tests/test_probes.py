@@ -174,3 +174,15 @@ def test_bad_inputs_are_refused():
         fit_linear_stack(
             torch.zeros(1, 10, 3), torch.zeros(10, dtype=torch.long), torch.zeros(1, 10).bool(), 2
         )
+
+
+def test_layer_chunks_do_not_change_results():
+    """Chunking is a memory/cache layout choice only: every problem keeps its own state."""
+    X = torch.from_numpy(np.stack([planted(n=200, seed=s)[0] for s in range(4)])).float()
+    y = torch.from_numpy(planted(n=200)[1])
+    train = torch.from_numpy(np.random.default_rng(1).random((2, 200)) < 0.7)
+    one, four = (fit_linear_stack(X, y, train, 4, layers_per_chunk=c) for c in (1, 4))
+    torch.testing.assert_close(one.coef, four.coef, rtol=0, atol=0)
+    kw = dict(seeds=[1, 2], layer_ids=[0, 1, 2, 3], hidden=16, max_epochs=4)
+    one, four = (fit_mlp_stack(X, y, train, 4, layers_per_chunk=c, **kw) for c in (1, 4))
+    torch.testing.assert_close(one.w1, four.w1, rtol=0, atol=0)

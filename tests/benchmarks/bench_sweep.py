@@ -149,6 +149,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-mlp", action="store_true")
+    parser.add_argument("--skip-linear", action="store_true")
     parser.add_argument("--sklearn-mlp-layers", default="all", metavar="LIST")
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument(
@@ -181,12 +182,16 @@ def main() -> None:
     splits = [split_samples(index, seed, "phrase") for seed in SEEDS]
     layers = list(range(N_STATES))
 
-    t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
-    print(f"linear, ours: {t_ours:.1f} s; L-BFGS iterations {iters}")
-    t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, threads)
-    print(f"linear, sklearn loop ({len(CONDITIONS) * N_STATES * len(SEEDS)} fits): {t_sk:.1f} s")
-    print(f"linear accuracy agreement: {agreement(acc_ours, acc_sk)}")
-    summary = f"linear: ours {t_ours:.1f} s vs sklearn {t_sk:.1f} s ({t_sk / t_ours:.1f}x)"
+    parts = []
+    if not args.skip_linear:
+        t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
+        print(f"linear, ours: {t_ours:.1f} s; L-BFGS iterations {iters}")
+        t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, threads)
+        print(
+            f"linear, sklearn loop ({len(CONDITIONS) * N_STATES * len(SEEDS)} fits): {t_sk:.1f} s"
+        )
+        print(f"linear accuracy agreement: {agreement(acc_ours, acc_sk)}")
+        parts.append(f"linear: ours {t_ours:.1f} s vs sklearn {t_sk:.1f} s ({t_sk / t_ours:.1f}x)")
 
     if not args.skip_mlp:
         m_ours, macc_ours, miters = ours(store, "mlp", work / "mlp", threads)
@@ -202,9 +207,9 @@ def main() -> None:
         m_sk *= scale
         print(f"mlp, sklearn loop: {m_sk:.1f} s{note}")
         print(f"mlp accuracy agreement: {agreement(macc_ours[:, sk_layers], macc_sk)}")
-        summary += f" | mlp: ours {m_ours:.1f} s vs sklearn {m_sk:.1f} s ({m_sk / m_ours:.1f}x)"
+        parts.append(f"mlp: ours {m_ours:.1f} s vs sklearn {m_sk:.1f} s ({m_sk / m_ours:.1f}x)")
     print(f"load at the end {os.getloadavg()}")
-    print(summary)
+    print(" | ".join(parts))
 
 
 if __name__ == "__main__":
