@@ -13,10 +13,13 @@ Two levels:
 Both standardise every feature with the training rows' mean and standard deviation (per layer and
 seed). The linear probe minimises the objective of scikit-learn's ``LogisticRegression(C=C)`` on
 standardised features, ``mean CE + ||W||^2 / (2 C n)`` (bias not penalised), with a batched
-L-BFGS that keeps every problem's own curvature pairs, step and stopping test (on CPUs with native
-bfloat16 it first runs on bfloat16 products, then polishes in float32). The MLP (one ReLU layer of
-512) follows ``MLPClassifier``'s loss, initialisation, Adam and stopping rule. On CPU, layers are
-processed in cache-sized chunks; on a GPU all layers and seeds of a condition go in one pass.
+L-BFGS that keeps every problem's own curvature pairs, step and stopping test. Its initial
+inverse Hessian is preconditioned along each layer's leading principal directions (half the
+iterations on anisotropic states), a line search costs no extra product over the states, and on
+CPUs with native bfloat16 it first runs on bfloat16 products, then polishes in float32. The MLP
+(one ReLU layer of 512) follows ``MLPClassifier``'s loss, initialisation, Adam and stopping rule.
+On CPU, layers are processed in cache-sized chunks; on a GPU all layers and seeds of a condition
+go in one pass.
 
 Example:
     >>> import numpy as np
@@ -67,22 +70,33 @@ def _check_inputs(X: Tensor, train: Tensor, n_classes: int, y: Tensor) -> None:
         raise ValueError(f"labels must lie in 0..{n_classes - 1}")
 
 
+def _weighted_sum(weights: Tensor, x: Tensor, block: int = 256) -> Tensor:
+    """``weights @ x`` in blocks of rows, the blocks added in float64 (float32 products lose
+    about sqrt(rows) ulps; blocks of 256 keep the result within 2e-7 of float64)."""
+    out = torch.zeros(weights.shape[0], x.shape[1], dtype=torch.float64, device=x.device)
+    for lo in range(0, x.shape[0], block):
+        out += (weights[:, lo : lo + block] @ x[lo : lo + block]).double()
+    return out
+
+
 def standardization(X: Tensor, train: Tensor) -> tuple[Tensor, Tensor]:
-    """Training-row mean and standard deviation per (layer, seed, feature), in float64.
+    """Training-row mean and standard deviation per (layer, seed, feature), as float64.
 
     Returns ``mean, scale`` of shape ``[L, S, d]``; a feature constant on the training rows gets
-    scale 1 (as ``StandardScaler``). Each layer is first shifted by its first row, so large
-    offsets do not cancel in ``E[x^2] - E[x]^2``.
+    scale 1 (as ``StandardScaler``). Each layer is first centred on the first seed's training
+    mean, so ``E[x^2] - E[x]^2`` cancels no digits (every seed's mean is near that centre).
     """
-    weights = train.to(torch.float64)
+    dtype = torch.promote_types(X.dtype, torch.float32)
+    weights = train.to(dtype)
     weights = weights / weights.sum(1, keepdim=True)  # [S, N]
     means, scales = [], []
     for layer in range(X.shape[0]):
-        origin = X[layer, :1].to(torch.float64)
-        x = X[layer].to(torch.float64) - origin  # [N, d]
-        m = weights @ x  # [S, d]
-        std = (weights @ x.square() - m.square()).clamp_min(0).sqrt()
-        mean = m + origin
+        x = X[layer].to(dtype)
+        centre = weights[:1] @ x  # the first seed's training mean, roughly: training rows only
+        x = x - centre  # [N, d]
+        m = _weighted_sum(weights, x)  # [S, d]
+        std = (_weighted_sum(weights, x.square_()) - m.square()).clamp_min(0).sqrt()
+        mean = m + centre.double()
         std = torch.where(std <= 1e-8 * mean.abs().clamp_min(1.0), torch.ones_like(std), std)
         means.append(mean)
         scales.append(std)
@@ -94,21 +108,17 @@ def _reference(mean: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
     return mean[:, :1].float(), scale[:, :1].float()
 
 
-def _precondition(
-    X: Tensor, mean: Tensor, scale: Tensor, extra_column: bool = False
-) -> tuple[Tensor, Tensor, Tensor]:
-    """``X`` shifted and scaled by the first seed's training statistics (float32 ``[L, N, d]``,
-    with a last column of ones if ``extra_column``).
+def _precondition(X: Tensor, mean: Tensor, scale: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``X`` shifted and scaled by the first seed's training statistics (float32 ``[L, N, d]``).
 
     Standardising the result with each seed's training statistics, expressed in the new
     coordinates (returned ``mu, sd`` ``[L, S, d]``, near 0 and 1), gives exactly that seed's
     z-scores of the raw states; only the rounding improves.
     """
-    L, N, d = X.shape
     ref_mean, ref_scale = _reference(mean, scale)
-    Xp = torch.ones(L, N, d + int(extra_column), dtype=torch.float32, device=X.device)
-    for layer in range(L):
-        torch.div(X[layer] - ref_mean[layer], ref_scale[layer], out=Xp[layer, :, :d])
+    Xp = torch.empty(X.shape, dtype=torch.float32, device=X.device)
+    for layer in range(X.shape[0]):
+        torch.div(X[layer] - ref_mean[layer], ref_scale[layer], out=Xp[layer])
     mu = ((mean - ref_mean.double()) / ref_scale.double()).float()
     sd = (scale / ref_scale.double()).float()
     return Xp, mu, sd
@@ -162,61 +172,112 @@ class LinearStack:
         return self.decision_function(X).argmax(-1)
 
 
+def _transposed(X: Tensor, block: int = 128) -> Tensor:
+    """``[L, N, d]`` -> contiguous ``[L, d, N]``, copied a block of rows at a time (on CPU about
+    5x faster than one strided copy, which misses the cache on every element)."""
+    out = torch.empty(X.shape[0], X.shape[2], X.shape[1], dtype=X.dtype, device=X.device)
+    for lo in range(0, X.shape[1], block):
+        out[:, :, lo : lo + block] = X[:, lo : lo + block].mT
+    return out
+
+
 class _LinearObjective:
     """Loss and gradient of the linear probes of some layers, all seeds in one pass.
 
     The parameters of problem (layer, seed) are ``V`` ``[K, d + 1]``: logits are
-    ``[x_p, 1] V^T`` on the preconditioned states ``x_p``. With the seed's training statistics
-    ``mu, sd`` in those coordinates, ``W = V[:, :d] * sd`` and ``b = V[:, d] + V[:, :d] mu`` are the
-    coefficients on z-scores, and the penalty ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2``.
+    ``x_p V[:, :d]^T + V[:, d]`` on the preconditioned states ``x_p``. With the seed's training
+    statistics ``mu, sd`` in those coordinates, ``W = V[:, :d] * sd`` and
+    ``b = V[:, d] + V[:, :d] mu`` are the coefficients on z-scores, and the penalty
+    ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2``.
 
-    With ``dtype=torch.bfloat16`` the two products run on a bfloat16 copy of the states (about 3x
-    faster on CPUs with AVX512-BF16/AMX), accurate enough to warm-start the float32 problem.
+    Logits are linear in ``V``, so a line search along ``p`` needs one product (``logits(p)``) and
+    the gradient one more (``gradient``), however many steps it tries. The products run in the
+    dtype of ``X``: on a bfloat16 copy they are several times faster on CPUs with AVX512-BF16/AMX
+    and accurate enough to warm-start the float32 problem. ``XT`` (``X`` transposed, or None)
+    serves the gradient: on CPU twice as fast as a transposed product.
     """
 
     def __init__(
         self,
-        Xa: Tensor,
+        X: Tensor,
+        XT: Tensor | None,
         onehot: Tensor,
         weight: Tensor,
         penalty: Tensor,
-        dtype: torch.dtype = torch.float32,
+        basis: tuple[Tensor, Tensor] | None = None,
     ):
-        self.Xa = Xa.to(dtype)  # [L, N, D] preconditioned states with a column of ones
-        self.dtype = dtype
+        self.X, self.XT, self.dtype = X, XT, X.dtype  # [L, N, d] preconditioned states
         self.onehot = onehot  # [N, S, K]
         self.weight = weight.T[..., None]  # [N, S, 1]: 1/n_train on training rows, else 0
-        self.penalty = penalty  # [L, S, 1, D]: lam * sd^2, 0 for the bias column
+        self.penalty = penalty  # [L, S, 1, d + 1]: lam * sd^2, 0 for the bias column
+        self.basis, self.shrink = basis if basis is not None else (None, None)
         self._groups: Tensor | None = None
 
-    def _select(self, groups: Tensor) -> tuple[Tensor, Tensor]:
+    def _select(self, groups: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
         if self._groups is None or not torch.equal(self._groups, groups):
             self._groups = groups
-            full = len(groups) == len(self.Xa)
-            self._X = self.Xa if full else self.Xa.index_select(0, groups)
-            self._pen = self.penalty if full else self.penalty.index_select(0, groups)
-        return self._X, self._pen
+            full = len(groups) == len(self.X)
+            pick = (lambda t: t) if full else (lambda t: t.index_select(0, groups))  # noqa: E731
+            self._X = pick(self.X)
+            self._XT = None if self.XT is None else pick(self.XT)
+            self._pen = pick(self.penalty)
+            if self.basis is not None:
+                self._basis, self._shrink = pick(self.basis), pick(self.shrink)
+        return self._X, self._XT, self._pen
 
-    def __call__(self, theta: Tensor, groups: Tensor) -> tuple[Tensor, Tensor]:
-        """``theta`` ``[G, S, K * D]`` for layers ``groups`` -> loss ``[G, S]`` (float64), grad."""
-        X, pen = self._select(groups)
-        G, N, D = X.shape
+    def precondition(self, v: Tensor, groups: Tensor) -> Tensor:
+        """``P v`` with ``P = I + B diag(shrink) B^T`` on every class's coefficients (``B``: the
+        layer's leading principal directions), or ``v`` without a basis."""
+        if self.basis is None:
+            return v
+        self._select(groups)
+        G, S = v.shape[:2]
+        B, shrink = self._basis, self._shrink
+        d = B.shape[1]
+        V = v.view(G, S, -1, d + 1)
+        W = V[..., :d].reshape(G, -1, d)
+        correction = torch.bmm(torch.bmm(W, B).mul_(shrink[:, None]), B.mT)
+        out = V.clone()
+        out[..., :d] += correction.view(G, S, -1, d)
+        return out.view_as(v)
+
+    def logits(self, theta: Tensor, groups: Tensor) -> Tensor:
+        """``theta`` ``[G, S, K * (d + 1)]`` -> logits ``[G, N, S, K]`` (float32)."""
+        X, _, _ = self._select(groups)
+        G, N, d = X.shape
         S, K = self.onehot.shape[1:]
-        V = theta.view(G, S, K, D)
-        Vx = V.view(G, S * K, D).to(self.dtype)
-        logits = torch.bmm(X, Vx.mT).float().view(G, N, S, K)
-        z = logits - logits.amax(-1, keepdim=True)  # softmax by hand: 3x faster on few classes
-        e = z.exp()
-        total = e.sum(-1, keepdim=True)
-        ce = total.log() - (z * self.onehot).sum(-1, keepdim=True)  # [G, N, S, 1]
-        f = (ce * self.weight).sum((1, 3), dtype=torch.float64)
-        shrink = pen * V
-        f += 0.5 * (shrink * V).sum((2, 3), dtype=torch.float64)
-        residual = (e.div_(total) - self.onehot).mul_(self.weight)  # [G, N, S, K]
-        residual = residual.view(G, N, S * K).to(self.dtype)
-        grad = torch.bmm(residual.mT, X).float().view(G, S, K, D)
-        grad += shrink
-        return f, grad.view(G, S, K * D)
+        V = theta.view(G, S, K, d + 1)
+        W = V[..., :d].to(self.dtype, memory_format=torch.contiguous_format).view(G, S * K, d)
+        z = torch.bmm(X, W.mT).float().view(G, N, S, K)
+        return z.add_(V[..., d][:, None])
+
+    def cross_entropy(self, z: Tensor) -> Tensor:
+        """Mean training cross-entropy ``[G, S]`` (float64) of logits ``z``."""
+        z = z - z.amax(-1, keepdim=True)  # softmax by hand: 3x faster on few classes
+        ce = z.exp().sum(-1, keepdim=True).log_() - (z * self.onehot).sum(-1, keepdim=True)
+        return (ce * self.weight).sum((1, 3), dtype=torch.float64)
+
+    def scaled(self, v: Tensor, groups: Tensor) -> Tensor:
+        """``pen * v`` ``[G, S, M]``: penalty gradient at ``v``; the penalty is ``v . that / 2``."""
+        _, _, pen = self._select(groups)
+        G, S, _, D = pen.shape
+        return (pen * v.view(G, S, -1, D)).view_as(v)
+
+    def gradient(self, z: Tensor, groups: Tensor) -> Tensor:
+        """Gradient ``[G, S, K * (d + 1)]`` of the cross-entropy at logits ``z``."""
+        X, XT, _ = self._select(groups)
+        G, N, d = X.shape
+        S, K = self.onehot.shape[1:]
+        e = (z - z.amax(-1, keepdim=True)).exp_()
+        residual = e.div_(e.sum(-1, keepdim=True)).sub_(self.onehot).mul_(self.weight)
+        flat = residual.view(G, N, S * K)
+        grad = torch.empty(G, S, K, d + 1, device=z.device)
+        if XT is None:
+            grad[..., :d] = torch.bmm(flat.mT.to(self.dtype), X).view(G, S, K, d)
+        else:
+            grad[..., :d] = torch.bmm(XT, flat.to(self.dtype)).view(G, d, S, K).permute(0, 2, 3, 1)
+        grad[..., d] = residual.sum(1)
+        return grad.view(G, S, -1)
 
 
 def bf16_is_fast(device: torch.device) -> bool:
@@ -229,15 +290,26 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _batched_lbfgs(
-    fun, theta: Tensor, *, max_iter: int, gtol: float, ftol: float = 1e-9, history: int = 10
+    obj: _LinearObjective,
+    theta: Tensor,
+    *,
+    max_iter: int,
+    gtol: float,
+    ftol: float = 1e-9,
+    history: int = 5,
+    exact: bool = True,
 ):
     """Minimise independent smooth convex problems ``theta[g, s]`` (``theta``: ``[G, S, M]``).
 
-    ``fun(theta_sub, groups)`` returns losses ``[G', S]`` and gradients for the groups (layers)
-    listed in ``groups``. Each problem keeps its own curvature pairs, Armijo backtracking step and
-    stopping test (max |gradient| <= ``gtol``, or a relative decrease of the loss <= ``ftol``), so
-    the result is that of one L-BFGS run per problem; groups whose problems have all stopped are
-    dropped from later evaluations.
+    ``obj`` gives, for the groups (layers) listed in ``groups``, the linear map to logits, the
+    cross-entropy and its gradient at given logits, the penalty's gradient (``scaled``) and the
+    initial inverse Hessian (``precondition``). Each problem keeps its own curvature pairs, Armijo
+    backtracking step and stopping test (max |gradient| <= ``gtol``, or a relative decrease of
+    the loss <= ``ftol``), so the result is that of one L-BFGS run per problem; groups whose
+    problems have all stopped are dropped from later evaluations. Trial points of the line
+    search reuse the logits of the step direction, so an iteration costs two products, or three
+    with ``exact`` (logits recomputed at each new point instead of updated: no drift, for the
+    final phase whose stopping test must hold on the exact objective).
     A failed line search (float32 precision exhausted) also stops a problem. Returns
     ``theta, n_iter [G, S], converged [G, S]``; converged is False only where ``max_iter`` ran out.
     """
@@ -248,7 +320,11 @@ def _batched_lbfgs(
     converged = torch.zeros(G, S, dtype=torch.bool, device=device)
     groups = torch.arange(G, device=device)
     x = theta.clone()
-    f, g = fun(x, groups)
+    z = obj.logits(x, groups)
+    px = obj.scaled(x, groups)  # penalty gradient; the penalty is px . x / 2
+    penalty = 0.5 * _dot(px, x).double()
+    f = obj.cross_entropy(z) + penalty
+    g = obj.gradient(z, groups) + px
     active = g.abs().amax(-1) > gtol
     pairs: list[tuple[Tensor, Tensor, Tensor]] = []  # (s, y, rho); rho = 0 marks a skipped pair
     gamma = torch.ones(G, S, device=device)
@@ -264,7 +340,8 @@ def _batched_lbfgs(
         if int((~alive).sum()) >= max(1, len(groups) // 10):
             retire(~alive)
             keep = alive.nonzero().squeeze(1)
-            x, f, g, active, gamma = x[keep], f[keep], g[keep], active[keep], gamma[keep]
+            state = (x, z, px, penalty, f, g, active, gamma)
+            x, z, px, penalty, f, g, active, gamma = (t[keep] for t in state)
             pairs = [(s[keep], yv[keep], rho[keep]) for s, yv, rho in pairs]
             groups = groups[keep]
         q = g.clone()
@@ -273,7 +350,7 @@ def _batched_lbfgs(
             a = rho * _dot(s, q)
             q.addcmul_(yv, a[..., None], value=-1.0)
             alphas.append(a)
-        r = q.mul_(gamma[..., None])
+        r = obj.precondition(q, groups).mul_(gamma[..., None])
         for (s, yv, rho), a in zip(pairs, reversed(alphas), strict=True):
             beta = rho * _dot(yv, r)
             r.addcmul_(s, (a - beta)[..., None])
@@ -284,39 +361,93 @@ def _batched_lbfgs(
             p = torch.where(uphill[..., None], -g, p)
             gtp = _dot(g, p)
         p.mul_(active[..., None])
+        # Along x + t p: logits z + t zp, penalty + t c1 + t^2 c2 (no product per trial).
+        zp, pp = obj.logits(p, groups), obj.scaled(p, groups)
+        c1, c2 = _dot(px, p).double(), 0.5 * _dot(pp, p).double()
         if it == 0:
             step = (1.0 / g.abs().sum(-1)).clamp(max=1.0)
         else:
             step = torch.ones_like(gtp)
-        new_x, new_f, new_g = x, f, g
+        taken = torch.zeros_like(step)
+        new_f = f
         pending = active.clone()
         for _ in range(30):
-            trial = torch.addcmul(x, p, step[..., None])
-            ft, gt = fun(trial, groups)
-            ok = pending & (ft <= f + 1e-4 * (step * gtp).double())
-            new_x = torch.where(ok[..., None], trial, new_x)
+            t = step.double()
+            ft = (
+                obj.cross_entropy(torch.addcmul(z, zp, step[:, None, :, None]))
+                + penalty
+                + t * (c1 + t * c2)
+            )
+            ok = pending & (ft <= f + 1e-4 * t * gtp.double())
+            taken = torch.where(ok, step, taken)
             new_f = torch.where(ok, ft, new_f)
-            new_g = torch.where(ok[..., None], gt, new_g)
             pending &= ~ok
             if not bool(pending.any()):
                 break
             step = torch.where(pending, step * 0.5, step)
         moved = active & ~pending
-        stalled = (f - new_f) <= ftol * f.abs().clamp_min(1.0)
-        s_vec, y_vec = new_x - x, new_g - g
+        stalled = (f - new_f <= ftol * f.abs().clamp_min(1.0)) & (it > 0)  # 1st step: unscaled
+        s_vec = p * taken[..., None]
+        x = x + s_vec
+        if exact:  # no rounding carried over from earlier steps: one more product
+            z, px = obj.logits(x, groups), obj.scaled(x, groups)
+            penalty = 0.5 * _dot(px, x).double()
+            new_f = torch.where(moved, obj.cross_entropy(z) + penalty, f)
+        else:
+            z = torch.addcmul(z, zp, taken[:, None, :, None])
+            px = torch.addcmul(px, pp, taken[..., None])
+            t = taken.double()
+            penalty = penalty + t * (c1 + t * c2)
+        new_g = obj.gradient(z, groups) + px
+        y_vec = new_g - g
         sy = _dot(s_vec, y_vec)
         valid = moved & (sy > 1e-10)
         rho = torch.where(valid, 1.0 / sy.clamp_min(1e-10), torch.zeros_like(sy))
-        yy = _dot(y_vec, y_vec).clamp_min(1e-30)
+        yy = _dot(y_vec, obj.precondition(y_vec, groups)).clamp_min(1e-30)
         gamma = torch.where(valid, sy / yy, gamma)
         pairs.append((s_vec, y_vec, rho))
         if len(pairs) > history:
             pairs.pop(0)
         n_iter[groups] += moved.long()
-        x, f, g = new_x, new_f, new_g
+        f, g = new_f, new_g
         active = moved & ~stalled & (g.abs().amax(-1) > gtol)
     retire(torch.ones(len(groups), dtype=torch.bool, device=device))
     return result, n_iter, converged
+
+
+#: The preconditioner's rank (leading principal directions per layer) and the softmax curvature
+#: it assumes along them; neither changes the optimum, only how fast L-BFGS reaches it
+#: (measured on the benchmark store: half the iterations at rank 32).
+PRECONDITION_RANK = 32
+PRECONDITION_CURVATURE = 0.1
+
+
+def _principal_basis(X: Tensor, XT: Tensor | None, lam: float) -> tuple[Tensor, Tensor] | None:
+    """Leading right singular vectors ``B`` ``[L, d, r]`` of every layer of ``X`` (``XT``: its
+    transpose, or None) and ``shrink`` ``[L, r]`` such that ``I + B diag(shrink) B^T`` scales the
+    curvature ``c e_i + lam`` along direction i down to that of the r-th.
+
+    A randomised range finder with one power iteration, products in ``X``'s dtype and a fixed
+    seed (the same basis every run).
+    """
+    r = PRECONDITION_RANK
+    L, N, d = X.shape
+    if r == 0 or min(N, d) <= 2 * r:
+        return None
+    generator = torch.Generator(device=X.device).manual_seed(0)
+    XT = X.mT if XT is None else XT
+
+    def times(A: Tensor, Q: Tensor) -> Tensor:
+        return torch.bmm(A, Q.to(X.dtype)).float()
+
+    omega = torch.randn(L, N, r + 8, generator=generator, device=X.device)
+    Q = torch.linalg.qr(times(XT, omega)).Q  # [L, d, q]
+    Q = torch.linalg.qr(times(XT, times(X, Q))).Q
+    _, s, vh = torch.linalg.svd(times(X, Q), full_matrices=False)
+    basis = torch.bmm(Q, vh.mT)[..., :r]
+    e = s[:, :r].square() / N
+    c = PRECONDITION_CURVATURE
+    return basis, (c * e[:, -1:] + lam) / (c * e + lam) - 1
 
 
 #: On CPU, layers are solved in chunks whose bfloat16 states fit in about this many bytes: a
@@ -332,7 +463,7 @@ def _layers_per_chunk(X: Tensor, requested: int | None) -> int:
         return requested
     if X.device.type != "cpu":
         return X.shape[0]
-    per_layer = X.shape[1] * (X.shape[2] + 1) * 2
+    per_layer = X.shape[1] * X.shape[2] * 2 * 2  # bfloat16 states and their transpose
     return max(1, min(X.shape[0], CPU_CHUNK_BYTES // per_layer))
 
 
@@ -382,20 +513,28 @@ def fit_linear_stack(
     step = _layers_per_chunk(X, layers_per_chunk)
     for lo in range(0, L, step):
         part = slice(lo, min(L, lo + step))
-        Xa, mu, sd = _precondition(X[part], mean[part], scale[part], extra_column=True)
+        Xp, mu, sd = _precondition(X[part], mean[part], scale[part])
         zeros = torch.zeros(*sd.shape[:2], 1, device=X.device)
         penalty = torch.cat([lam[:, None] * sd.square(), zeros], -1)[:, :, None, :]
-        theta = torch.zeros(len(Xa), S, K * (d + 1), device=X.device)
+        theta = torch.zeros(len(Xp), S, K * (d + 1), device=X.device)
         if warm:
-            rough = _LinearObjective(Xa, onehot, weight, penalty, dtype=torch.bfloat16)
-            theta, n_iter[part], _ = _batched_lbfgs(rough, theta, max_iter=max_iter, gtol=tol)
-            del rough
-        objective = _LinearObjective(Xa, onehot, weight, penalty)
+            Xb = Xp.to(torch.bfloat16)
+            XTb = _transposed(Xb) if Xb.device.type == "cpu" else None
+            basis = _principal_basis(Xb, XTb, float(lam.min()))
+            rough = _LinearObjective(Xb, XTb, onehot, weight, penalty, basis)
+            theta, n_iter[part], _ = _batched_lbfgs(
+                rough, theta, max_iter=max_iter, gtol=tol, exact=False
+            )
+            del rough, Xb, XTb
+        else:
+            basis = _principal_basis(Xp, None, float(lam.min()))
+        # The float32 polish takes a few iterations: not worth a transposed copy.
+        objective = _LinearObjective(Xp, None, onehot, weight, penalty, basis)
         theta, polish, converged[part] = _batched_lbfgs(
             objective, theta, max_iter=max_iter, gtol=tol
         )
         n_iter[part] += polish
-        V = theta.view(len(Xa), S, K, d + 1)
+        V = theta.view(len(Xp), S, K, d + 1)
         coef[part] = V[..., :d] * sd[:, :, None, :]
         intercept[part] = V[..., d] + (V[..., :d] * mu[:, :, None, :]).sum(-1)
     return LinearStack(

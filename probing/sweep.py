@@ -241,13 +241,12 @@ def _load_layers(store: Store, condition: str, layers: Sequence[int]):
             f"{store.path}/{condition}.safetensors has {states.shape[0]} rows; "
             f"the index has {len(store.index)}"
         )
-    every = list(layers) == list(range(states.shape[1]))
-    rows = np.array(states if every else states[:, list(layers), :])  # one read of the file
+    X = torch.empty(len(layers), states.shape[0], states.shape[2], dtype=torch.float32)
+    for pos, layer in enumerate(layers):  # one strided read of the file per layer, no other copy
+        X[pos].numpy()[...] = states[:, layer]
     del states
-    X = torch.from_numpy(rows).to(torch.float32).permute(1, 0, 2).contiguous()  # [L, N, d]
-    del rows
-    # A float64 sum of float32 values cannot overflow: it is finite iff every state is.
-    if not bool(X.sum(dtype=torch.float64).isfinite()):
+    # A float32 sum is finite only if every state is (it may also overflow: then look closer).
+    if not (bool(X.sum().isfinite()) or bool(torch.isfinite(X).all())):
         layer_pos, row, _ = (int(i) for i in (~torch.isfinite(X)).nonzero()[0])
         raise ValueError(
             f"{store.path}/{condition}.safetensors has NaN or infinite states "

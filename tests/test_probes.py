@@ -12,6 +12,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
+from probing import probes
 from probing.probes import LinearProbe, MLPProbe, fit_linear_stack, fit_mlp_stack
 
 
@@ -58,23 +59,99 @@ def test_linear_probe_solves_sklearns_objective(C):
     assert (ours.predict(X[300:]) == ref.predict(X[300:])).mean() >= 0.99
 
 
-def test_batched_linear_equals_separate_fits():
-    """Every (layer, seed) problem of a stack is the problem fitted alone."""
+def objective_and_gradient(Z, y, W, b, C=1.0):
+    """``LogisticRegression``'s objective on z-scores ``Z`` and its max |gradient|, in float64."""
+    n, K = len(y), W.shape[0]
+    z = Z @ W.T + b
+    z -= z.max(1, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(1, keepdims=True)
+    residual = p - np.eye(K)[y]
+    f = -np.log(p[np.arange(n), y]).mean() + (W**2).sum() / (2 * C * n)
+    gradient = np.concatenate([(residual.T @ Z / n + W / (C * n)).ravel(), residual.mean(0)])
+    return f, np.abs(gradient).max()
+
+
+@pytest.mark.parametrize("bf16_warmup", [False, True])
+def test_batched_linear_equals_separate_fits(bf16_warmup):
+    """Every (layer, seed) problem of a stack is the problem fitted alone, on either path."""
     rng = np.random.default_rng(1)
-    X = np.stack([planted(seed=s)[0] for s in range(3)])  # [L=3, N, d]
+    # float32 states, as a store holds them (the reference solves on the same rounded values)
+    X = np.stack([planted(seed=s)[0] for s in range(3)]).astype(np.float32).astype(np.float64)
     y = planted()[1]
     train = rng.random((2, X.shape[1])) < 0.7  # [S=2, N], different rows per seed
+    tol = 1e-5
     stack = fit_linear_stack(
-        torch.from_numpy(X).float(), torch.from_numpy(y), torch.from_numpy(train), 4, tol=1e-5
+        torch.from_numpy(X).float(),
+        torch.from_numpy(y),
+        torch.from_numpy(train),
+        4,
+        tol=tol,
+        bf16_warmup=bf16_warmup,
     )
     assert bool(stack.converged.all())
     for layer in range(3):
         for seed in range(2):
-            alone = sklearn_linear(X[layer][train[seed]], y[train[seed]])[-1]
-            coef = stack.coef[layer, seed].numpy()
-            assert np.abs(coef - alone.coef_).max() < 3e-3 * np.abs(alone.coef_).max()
+            alone = sklearn_linear(X[layer][train[seed]], y[train[seed]])
+            Z, yy = alone[0].transform(X[layer][train[seed]]), y[train[seed]]
+            lr = alone[-1]
+            coef, intercept = stack.coef[layer, seed].double(), stack.intercept[layer, seed]
+            f, grad = objective_and_gradient(Z, yy, coef.numpy(), intercept.double().numpy())
+            f_ref, _ = objective_and_gradient(Z, yy, lr.coef_, lr.intercept_)
+            # Stopped at max |gradient| <= tol, or where float32 logits no longer resolve the
+            # loss's decrease (relative 1e-9; on these problems at |g| <= 2.5e-5). Then the
+            # objective is within |g|^2 / (2 lambda) ~ 1e-7 of the optimum and the coefficients
+            # within |g| / lambda ~ 1e-2 of the scale (lambda = 1 / n_train).
+            assert grad <= 3 * tol
+            assert 0 <= f - f_ref + 1e-12 and f - f_ref < 1e-7
+            assert np.abs(coef.numpy() - lr.coef_).max() < 1e-2 * np.abs(lr.coef_).max()
     pred = stack.predict(torch.from_numpy(X).float())
     assert pred.shape == (3, 2, X.shape[1])
+
+
+def anisotropic(n=400, d=160, k=4, rank=24, seed=0):
+    """Classes in a few directions on top of a strong low-rank background (as LLM states)."""
+    rng = np.random.default_rng(seed)
+    y = rng.integers(0, k, n)
+    background = (
+        rng.normal(size=(n, rank)) * (20.0 / np.arange(1, rank + 1)) @ rng.normal(size=(rank, d))
+    )
+    X = background + rng.normal(size=(n, d)) + 0.8 * rng.normal(size=(k, d))[y]
+    return X, y
+
+
+def test_preconditioner_keeps_the_optimum_and_saves_iterations(monkeypatch):
+    X, y = anisotropic()
+    Xt = torch.from_numpy(np.stack([X, X[:, ::-1].copy()])).float()
+    train = torch.from_numpy(np.random.default_rng(2).random((2, len(y))) < 0.7)
+    fit = lambda: fit_linear_stack(  # noqa: E731
+        Xt, torch.from_numpy(y), train, 4, tol=1e-6, bf16_warmup=False
+    )
+    with_basis = fit()
+    monkeypatch.setattr(probes, "PRECONDITION_RANK", 0)
+    plain = fit()
+    scale = plain.coef.abs().max()
+    assert (with_basis.coef - plain.coef).abs().max() < 1e-2 * scale
+    # Deterministic iteration counts on CPU; a wrong preconditioner (e.g. inverted shrink) would
+    # need more iterations, not fewer.
+    assert with_basis.n_iter.sum() <= 0.75 * plain.n_iter.sum(), (with_basis.n_iter, plain.n_iter)
+
+
+def test_principal_basis_spans_the_leading_singular_vectors():
+    """Against a full SVD (numpy) on a matrix with a spectral gap after the 32nd value."""
+    rng = np.random.default_rng(3)
+    r = probes.PRECONDITION_RANK
+    U, _ = np.linalg.qr(rng.normal(size=(300, 300)))
+    V, _ = np.linalg.qr(rng.normal(size=(200, 200)))
+    s = np.concatenate([np.linspace(50, 20, r), np.linspace(2, 0.1, 200 - r)])
+    A = (U[:, :200] * s) @ V.T
+    basis, shrink = probes._principal_basis(torch.from_numpy(A).float()[None], None, 1e-3)
+    assert basis.shape == (1, 200, r)
+    torch.testing.assert_close(basis[0].T @ basis[0], torch.eye(r), atol=1e-4, rtol=0)
+    cosines = np.linalg.svd(V[:, :r].T @ basis[0].double().numpy(), compute_uv=False)
+    assert cosines.min() > 0.999  # the same subspace
+    assert bool((shrink <= 0).all() and (shrink > -1).all())  # P shrinks, stays positive
+    assert float(shrink[0, -1]) == 0.0 and bool((shrink[0, :-1] < 0).all())
 
 
 def test_training_statistics_ignore_test_rows():

@@ -15,8 +15,8 @@ from probing.stats import (
     paired_bootstrap_ci,
     paired_permutation_pvalue,
 )
-from probing.store import save_store
-from probing.sweep import MLPSettings, SweepConfig, parse_layers, sweep
+from probing.store import open_store, save_store
+from probing.sweep import MLPSettings, SweepConfig, _load_layers, parse_layers, sweep
 from prompts.splits import held_out_phrasings
 
 N_STATES, D = 5, 16  # hidden states 0..4
@@ -319,6 +319,11 @@ def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
     save_store(tmp_path / "inf", info, index, {"full": bad})
     with pytest.raises(ValueError, match="NaN or infinite"):
         sweep([tmp_path / "inf"], None, SweepConfig(seeds=(41,)), progress=False)
+    # Huge but finite states overflow a float32 sum: loaded as they are, not refused.
+    bad[:, 2, :] = 3e38
+    save_store(tmp_path / "huge", info, index, {"full": bad})
+    X = _load_layers(open_store(tmp_path / "huge"), "full", [0, 2, 4])
+    np.testing.assert_array_equal(X.numpy(), bad[:, [0, 2, 4]].transpose(1, 0, 2))
     with pytest.raises(ValueError, match="layer 9 is out of range"):
         sweep([store_a], None, SweepConfig(layers="9"), progress=False)
     # Keep, for the two support pairs, only the phrasings seed 41 holds out: no training rows.

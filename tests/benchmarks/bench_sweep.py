@@ -144,6 +144,7 @@ def agreement(a: np.ndarray, b: np.ndarray) -> str:
 def main() -> None:
     import torch
 
+    import probing.probes  # noqa: F401  (imports scikit-learn: kept out of both timings)
     from probing.store import open_store, save_store
     from prompts.splits import split_samples
 
