@@ -450,9 +450,9 @@ def _principal_basis(X: Tensor, XT: Tensor | None, lam: float) -> tuple[Tensor, 
     return basis, (c * e[:, -1:] + lam) / (c * e + lam) - 1
 
 
-#: On CPU, layers are solved in chunks whose bfloat16 states fit in about this many bytes: a
-#: chunk that stays in cache across iterations is several times faster per layer (measured on a
-#: 2-core Xeon: 1.1-2.4 ms per layer and evaluation for 1-4 layers, 4.8 ms for 29 at once).
+#: On CPU, layers are solved in chunks whose bfloat16 states (and their transpose) fit in about
+#: this many bytes, which stay in cache across iterations (measured on a 2-core Xeon, the
+#: benchmark's ``full`` condition: 2.0 s with 2 layers per chunk, 2.4 s with 8, 2.8 s with 29).
 CPU_CHUNK_BYTES = 24 << 20
 
 
