@@ -71,8 +71,8 @@ def _check_inputs(X: Tensor, train: Tensor, n_classes: int, y: Tensor) -> None:
 
 
 def _weighted_sum(weights: Tensor, x: Tensor, block: int = 256) -> Tensor:
-    """``weights @ x`` in blocks of rows, the blocks added in float64 (float32 products lose
-    about sqrt(rows) ulps; blocks of 256 keep the result within 2e-7 of float64)."""
+    """``weights @ x`` in blocks of rows, the blocks added in float64 (a float32 product loses
+    about sqrt(rows) ulps; adding blocks of 256 rows in float64 bounds that loss)."""
     out = torch.zeros(weights.shape[0], x.shape[1], dtype=torch.float64, device=x.device)
     for lo in range(0, x.shape[0], block):
         out += (weights[:, lo : lo + block] @ x[lo : lo + block]).double()
@@ -360,7 +360,6 @@ def _batched_lbfgs(
         if bool(uphill.any()):
             p = torch.where(uphill[..., None], -g, p)
             gtp = _dot(g, p)
-        p.mul_(active[..., None])
         # Along x + t p: logits z + t zp, penalty + t c1 + t^2 c2 (no product per trial).
         zp, pp = obj.logits(p, groups), obj.scaled(p, groups)
         c1, c2 = _dot(px, p).double(), 0.5 * _dot(pp, p).double()
@@ -385,7 +384,7 @@ def _batched_lbfgs(
             if not bool(pending.any()):
                 break
             step = torch.where(pending, step * 0.5, step)
-        moved = active & ~pending
+        moved = active & ~pending  # a stopped problem is never pending, so takes no step
         stalled = (f - new_f <= ftol * f.abs().clamp_min(1.0)) & (it > 0)  # 1st step: unscaled
         s_vec = p * taken[..., None]
         x = x + s_vec
