@@ -70,58 +70,68 @@ def _check_inputs(X: Tensor, train: Tensor, n_classes: int, y: Tensor) -> None:
         raise ValueError(f"labels must lie in 0..{n_classes - 1}")
 
 
-def _weighted_sum(weights: Tensor, x: Tensor, block: int = 256) -> Tensor:
-    """``weights @ x`` in blocks of rows, the blocks added in float64 (a float32 product loses
-    about sqrt(rows) ulps; adding blocks of 256 rows in float64 bounds that loss)."""
-    out = torch.zeros(weights.shape[0], x.shape[1], dtype=torch.float64, device=x.device)
-    for lo in range(0, x.shape[0], block):
-        out += (weights[:, lo : lo + block] @ x[lo : lo + block]).double()
-    return out
+class NonFiniteStates(ValueError):
+    """A layer's states hold NaN or infinite values (or values too large to standardise in
+    float32); ``layer`` is its position in the states given to the fit."""
+
+    def __init__(self, layer: int):
+        super().__init__(f"layer {layer} of the states has NaN, infinite or too large values")
+        self.layer = layer
 
 
-def standardization(X: Tensor, train: Tensor) -> tuple[Tensor, Tensor]:
-    """Training-row mean and standard deviation per (layer, seed, feature), as float64.
+def _preconditioned(
+    X: Tensor,
+    layers: slice,
+    train: Tensor,
+    out: Tensor,
+    low: Tensor | None = None,
+    block: int = 256,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Precondition raw states and measure every seed's training statistics, in one pass.
 
-    Returns ``mean, scale`` of shape ``[L, S, d]``; a feature constant on the training rows gets
-    scale 1 (as ``StandardScaler``). Each layer is first centred on the first seed's training
-    mean, so ``E[x^2] - E[x]^2`` cancels no digits (every seed's mean is near that centre).
+    Each layer ``layers`` of ``X`` ``[L, N, d]`` (``G`` of them) is shifted and scaled per
+    feature by a frame (mean and std of about 256 of the first seed's training rows) and
+    written as float32 into ``out[..., :d]`` (and, as bfloat16, into ``low[..., :d]`` if
+    given). Returns ``mean, scale`` ``[G, S, d]`` (float64), each seed's training mean
+    and std of the raw features (a constant feature gets scale 1, as in ``StandardScaler``), and
+    ``mu, sd`` (float32), the same statistics in the frame's coordinates (near 0 and 1): the
+    z-scores are ``(out - mu) / sd``. Moments of a block of rows are float32 products, the
+    blocks added in float64. Raises ``NonFiniteStates`` on NaN or infinite states.
     """
-    dtype = torch.promote_types(X.dtype, torch.float32)
-    weights = train.to(dtype)
-    weights = weights / weights.sum(1, keepdim=True)  # [S, N]
-    means, scales = [], []
-    for layer in range(X.shape[0]):
-        x = X[layer].to(dtype)
-        centre = weights[:1] @ x  # the first seed's training mean, roughly: training rows only
-        x = x - centre  # [N, d]
-        m = _weighted_sum(weights, x)  # [S, d]
-        std = (_weighted_sum(weights, x.square_()) - m.square()).clamp_min(0).sqrt()
-        mean = m + centre.double()
-        std = torch.where(std <= 1e-8 * mean.abs().clamp_min(1.0), torch.ones_like(std), std)
-        means.append(mean)
-        scales.append(std)
-    return torch.stack(means), torch.stack(scales)
-
-
-def _reference(mean: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
-    """The first seed's training statistics as float32 ``[L, 1, d]`` (a per-feature frame)."""
-    return mean[:, :1].float(), scale[:, :1].float()
-
-
-def _precondition(X: Tensor, mean: Tensor, scale: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``X`` shifted and scaled by the first seed's training statistics (float32 ``[L, N, d]``).
-
-    Standardising the result with each seed's training statistics, expressed in the new
-    coordinates (returned ``mu, sd`` ``[L, S, d]``, near 0 and 1), gives exactly that seed's
-    z-scores of the raw states; only the rounding improves.
-    """
-    ref_mean, ref_scale = _reference(mean, scale)
-    Xp = torch.empty(X.shape, dtype=torch.float32, device=X.device)
-    for layer in range(X.shape[0]):
-        torch.div(X[layer] - ref_mean[layer], ref_scale[layer], out=Xp[layer])
-    mu = ((mean - ref_mean.double()) / ref_scale.double()).float()
-    sd = (scale / ref_scale.double()).float()
-    return Xp, mu, sd
+    _, N, d = X.shape
+    G = layers.stop - layers.start
+    S = train.shape[0]
+    weights = train.float()
+    weights /= weights.sum(1, keepdim=True)  # [S, N]
+    first = train[0].nonzero().squeeze(1)
+    sample = first[:: max(1, len(first) // 256)]
+    mean = torch.empty(G, S, d, dtype=torch.float64, device=X.device)
+    scale, mu, sd = torch.empty_like(mean), torch.empty_like(mean), torch.empty_like(mean)
+    for layer in range(G):
+        x = X[layers.start + layer]
+        ref = x.index_select(0, sample).double()  # float64: no overflow on huge states
+        shift = ref.mean(0)
+        unit = ref.sub_(shift).square_().mean(0).sqrt_()  # 30x faster than Tensor.std here
+        shift, unit = shift.float(), torch.where(unit > 0, unit, 1.0).float()
+        inverse = 1.0 / unit
+        m1 = torch.zeros(S, d, dtype=torch.float64, device=X.device)
+        m2 = torch.zeros_like(m1)
+        for lo in range(0, N, block):
+            xp = out[layer, lo : lo + block, :d]
+            torch.sub(x[lo : lo + block], shift, out=xp).mul_(inverse)
+            if low is not None:
+                low[layer, lo : lo + block, :d] = xp
+            w = weights[:, lo : lo + block]
+            m1 += (w @ xp).double()
+            m2 += (w @ xp.square()).double()
+        if not bool((m1.isfinite() & m2.isfinite()).all()):
+            raise NonFiniteStates(layers.start + layer)
+        unit = unit.double()
+        mean[layer] = shift.double() + unit * m1
+        std = unit * (m2 - m1.square()).clamp_min(0).sqrt()
+        scale[layer] = torch.where(std <= 1e-8 * mean[layer].abs().clamp_min(1.0), 1.0, std)
+        mu[layer], sd[layer] = m1, scale[layer] / unit
+    return mean, scale, mu.float(), sd.float()
 
 
 def _folded_logits(
@@ -161,6 +171,7 @@ class LinearStack:
     intercept: Tensor  # [L, S, K]
     n_iter: Tensor  # [L, S] L-BFGS iterations used
     converged: Tensor  # [L, S] False where max_iter ran out
+    logits: Tensor | None = None  # [L, S, N, K] logits of the N rows it was fitted on
 
     def decision_function(self, X: Tensor) -> Tensor:
         """Logits ``[L, S, N, K]`` for raw states ``X`` ``[L, N, d]``."""
@@ -172,58 +183,49 @@ class LinearStack:
         return self.decision_function(X).argmax(-1)
 
 
-def _transposed(X: Tensor, block: int = 128) -> Tensor:
-    """``[L, N, d]`` -> contiguous ``[L, d, N]``, copied a block of rows at a time (on CPU about
-    5x faster than one strided copy, which misses the cache on every element)."""
-    out = torch.empty(X.shape[0], X.shape[2], X.shape[1], dtype=X.dtype, device=X.device)
-    for lo in range(0, X.shape[1], block):
-        out[:, :, lo : lo + block] = X[:, lo : lo + block].mT
-    return out
-
-
 class _LinearObjective:
     """Loss and gradient of the linear probes of some layers, all seeds in one pass.
 
-    The parameters of problem (layer, seed) are ``V`` ``[K, d + 1]``: logits are
-    ``x_p V[:, :d]^T + V[:, d]`` on the preconditioned states ``x_p``. With the seed's training
+    ``X`` ``[G, N, D]`` holds the preconditioned states, a column of ones (the bias, column
+    ``d``) and zero padding up to an aligned width ``D``. Problem (layer, seed) has parameters
+    ``V`` ``[K, D]`` (flattened to ``K * D``) and logits ``X V^T``. With the seed's training
     statistics ``mu, sd`` in those coordinates, ``W = V[:, :d] * sd`` and
     ``b = V[:, d] + V[:, :d] mu`` are the coefficients on z-scores, and the penalty
-    ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2``.
+    ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2`` (``penalty``: ``lam * sd^2``, 0 on the
+    bias and padding).
 
-    Logits are linear in ``V``, so a line search along ``p`` needs one product (``logits(p)``) and
-    the gradient one more (``gradient``), however many steps it tries. The products run in the
-    dtype of ``X``: on a bfloat16 copy they are several times faster on CPUs with AVX512-BF16/AMX
-    and accurate enough to warm-start the float32 problem. ``XT`` (``X`` transposed, or None)
-    serves the gradient: on CPU twice as fast as a transposed product.
+    Logits are linear in ``V``, so a line search along ``p`` needs one product (``logits(p)``)
+    and the gradient one more, however many steps it tries. Logits are kept class-major,
+    ``[G, S, K, N]``, where the softmax's reductions over classes vectorise. The products run
+    in the dtype of ``X``: on a bfloat16 copy they are several times faster on CPUs with
+    AVX512-BF16/AMX and accurate enough to warm-start the float32 problem.
     """
 
     def __init__(
         self,
         X: Tensor,
-        XT: Tensor | None,
         onehot: Tensor,
         weight: Tensor,
         penalty: Tensor,
         basis: tuple[Tensor, Tensor] | None = None,
     ):
-        self.X, self.XT, self.dtype = X, XT, X.dtype  # [L, N, d] preconditioned states
-        self.onehot = onehot  # [N, S, K]
-        self.weight = weight.T[..., None]  # [N, S, 1]: 1/n_train on training rows, else 0
-        self.penalty = penalty  # [L, S, 1, d + 1]: lam * sd^2, 0 for the bias column
+        self.X, self.dtype = X, X.dtype
+        self.weight = weight  # [S, 1, N]: 1/n_train on training rows, else 0
+        self.target = onehot * weight  # [S, K, N]
+        self.penalty = penalty  # [G, S, 1, D]
         self.basis, self.shrink = basis if basis is not None else (None, None)
         self._groups: Tensor | None = None
 
-    def _select(self, groups: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+    def _select(self, groups: Tensor) -> tuple[Tensor, Tensor]:
         if self._groups is None or not torch.equal(self._groups, groups):
             self._groups = groups
             full = len(groups) == len(self.X)
             pick = (lambda t: t) if full else (lambda t: t.index_select(0, groups))  # noqa: E731
             self._X = pick(self.X)
-            self._XT = None if self.XT is None else pick(self.XT)
             self._pen = pick(self.penalty)
             if self.basis is not None:
                 self._basis, self._shrink = pick(self.basis), pick(self.shrink)
-        return self._X, self._XT, self._pen
+        return self._X, self._pen
 
     def precondition(self, v: Tensor, groups: Tensor) -> Tensor:
         """``P v`` with ``P = I + B diag(shrink) B^T`` on every class's coefficients (``B``: the
@@ -231,54 +233,43 @@ class _LinearObjective:
         if self.basis is None:
             return v
         self._select(groups)
-        G, S = v.shape[:2]
         B, shrink = self._basis, self._shrink
-        d = B.shape[1]
-        V = v.view(G, S, -1, d + 1)
-        W = V[..., :d].reshape(G, -1, d)
-        correction = torch.bmm(torch.bmm(W, B).mul_(shrink[:, None]), B.mT)
-        out = V.clone()
-        out[..., :d] += correction.view(G, S, -1, d)
-        return out.view_as(v)
+        V = v.view(v.shape[0], -1, B.shape[1])
+        correction = torch.bmm(torch.bmm(V, B).mul_(shrink[:, None]), B.mT)
+        return correction.add_(V).view_as(v)
 
     def logits(self, theta: Tensor, groups: Tensor) -> Tensor:
-        """``theta`` ``[G, S, K * (d + 1)]`` -> logits ``[G, N, S, K]`` (float32)."""
-        X, _, _ = self._select(groups)
-        G, N, d = X.shape
-        S, K = self.onehot.shape[1:]
-        V = theta.view(G, S, K, d + 1)
-        W = V[..., :d].to(self.dtype, memory_format=torch.contiguous_format).view(G, S * K, d)
-        z = torch.bmm(X, W.mT).float().view(G, N, S, K)
-        return z.add_(V[..., d][:, None])
+        """``theta`` ``[G, S, K * D]`` -> logits ``[G, S, K, N]`` (float32)."""
+        X, _ = self._select(groups)
+        G, N, D = X.shape
+        S, K = self.target.shape[:2]
+        z = torch.bmm(X, theta.view(G, S * K, D).to(self.dtype).mT)  # [G, N, S * K]
+        return torch.empty(G, S * K, N, device=z.device).copy_(z.mT).view(G, S, K, N)
 
     def cross_entropy(self, z: Tensor) -> Tensor:
         """Mean training cross-entropy ``[G, S]`` (float64) of logits ``z``."""
-        z = z - z.amax(-1, keepdim=True)  # softmax by hand: 3x faster on few classes
-        ce = z.exp().sum(-1, keepdim=True).log_() - (z * self.onehot).sum(-1, keepdim=True)
-        return (ce * self.weight).sum((1, 3), dtype=torch.float64)
+        s = z - z.amax(2, keepdim=True)  # both terms below are then >= 0: no cancellation
+        log_sum = s.exp().sum(2, keepdim=True).log_()
+        f64 = torch.float64
+        return (log_sum * self.weight).sum((2, 3), dtype=f64) - (s * self.target).sum(
+            (2, 3), dtype=f64
+        )
 
     def scaled(self, v: Tensor, groups: Tensor) -> Tensor:
         """``pen * v`` ``[G, S, M]``: penalty gradient at ``v``; the penalty is ``v . that / 2``."""
-        _, _, pen = self._select(groups)
+        _, pen = self._select(groups)
         G, S, _, D = pen.shape
         return (pen * v.view(G, S, -1, D)).view_as(v)
 
     def gradient(self, z: Tensor, groups: Tensor) -> Tensor:
-        """Gradient ``[G, S, K * (d + 1)]`` of the cross-entropy at logits ``z``."""
-        X, XT, _ = self._select(groups)
-        G, N, d = X.shape
-        S, K = self.onehot.shape[1:]
-        e = (z - z.amax(-1, keepdim=True)).exp_()
-        residual = e.div_(e.sum(-1, keepdim=True)).sub_(self.onehot).mul_(self.weight)
-        flat = residual.view(G, N, S * K)
-        grad = torch.empty(G, S, K, d + 1, device=z.device)
-        if XT is None:
-            grad[..., :d] = torch.bmm(flat.mT.to(self.dtype), X).view(G, S, K, d)
-        else:
-            grad[..., :d] = torch.bmm(XT, flat.to(self.dtype)).view(G, d, S, K).permute(0, 2, 3, 1)
-        grad[..., d] = residual.sum(1)
-        return grad.view(G, S, -1)
-
+        """Gradient ``[G, S, K * D]`` of the cross-entropy at logits ``z``."""
+        X, _ = self._select(groups)
+        G, N, D = X.shape
+        S, K = self.target.shape[:2]
+        e = (z - z.amax(2, keepdim=True)).exp_()
+        residual = e.mul_(self.weight / e.sum(2, keepdim=True)).sub_(self.target)
+        grad = torch.bmm(residual.view(G, S * K, N).to(self.dtype), X)
+        return grad.float().view(G, S, K * D)
 
 def bf16_is_fast(device: torch.device) -> bool:
     """Whether bfloat16 products beat float32 here: CPUs with native BF16 support."""
@@ -286,7 +277,11 @@ def bf16_is_fast(device: torch.device) -> bool:
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
-    return (a * b).sum(-1)
+    return torch.linalg.vecdot(a, b)
+
+
+def _max_abs(a: Tensor) -> Tensor:
+    return torch.linalg.vector_norm(a, float("inf"), -1)
 
 
 def _batched_lbfgs(
@@ -311,7 +306,8 @@ def _batched_lbfgs(
     with ``exact`` (logits recomputed at each new point instead of updated: no drift, for the
     final phase whose stopping test must hold on the exact objective).
     A failed line search (float32 precision exhausted) also stops a problem. Returns
-    ``theta, n_iter [G, S], converged [G, S]``; converged is False only where ``max_iter`` ran out.
+    ``theta``, its logits (exact with ``exact``), ``n_iter [G, S]`` and ``converged [G, S]``
+    (False only where ``max_iter`` ran out).
     """
     G, S, _ = theta.shape
     device = theta.device
@@ -321,16 +317,18 @@ def _batched_lbfgs(
     groups = torch.arange(G, device=device)
     x = theta.clone()
     z = obj.logits(x, groups)
+    result_z = torch.empty_like(z)
     px = obj.scaled(x, groups)  # penalty gradient; the penalty is px . x / 2
     penalty = 0.5 * _dot(px, x).double()
     f = obj.cross_entropy(z) + penalty
-    g = obj.gradient(z, groups) + px
-    active = g.abs().amax(-1) > gtol
+    g = obj.gradient(z, groups).add_(px)
+    active = _max_abs(g) > gtol
     pairs: list[tuple[Tensor, Tensor, Tensor]] = []  # (s, y, rho); rho = 0 marks a skipped pair
     gamma = torch.ones(G, S, device=device)
 
     def retire(done: Tensor) -> None:
         result[groups[done]] = x[done]
+        result_z[groups[done]] = z[done]
         converged[groups[done]] = ~active[done]
 
     for it in range(max_iter):
@@ -364,7 +362,7 @@ def _batched_lbfgs(
         zp, pp = obj.logits(p, groups), obj.scaled(p, groups)
         c1, c2 = _dot(px, p).double(), 0.5 * _dot(pp, p).double()
         if it == 0:
-            step = (1.0 / g.abs().sum(-1)).clamp(max=1.0)
+            step = (1.0 / torch.linalg.vector_norm(g, 1, -1)).clamp(max=1.0)
         else:
             step = torch.ones_like(gtp)
         taken = torch.zeros_like(step)
@@ -373,7 +371,7 @@ def _batched_lbfgs(
         for _ in range(30):
             t = step.double()
             ft = (
-                obj.cross_entropy(torch.addcmul(z, zp, step[:, None, :, None]))
+                obj.cross_entropy(torch.addcmul(z, zp, step[..., None, None]))
                 + penalty
                 + t * (c1 + t * c2)
             )
@@ -386,18 +384,18 @@ def _batched_lbfgs(
             step = torch.where(pending, step * 0.5, step)
         moved = active & ~pending  # a stopped problem is never pending, so takes no step
         stalled = (f - new_f <= ftol * f.abs().clamp_min(1.0)) & (it > 0)  # 1st step: unscaled
-        s_vec = p * taken[..., None]
-        x = x + s_vec
+        s_vec = p.mul_(taken[..., None])
+        x.add_(s_vec)
         if exact:  # no rounding carried over from earlier steps: one more product
             z, px = obj.logits(x, groups), obj.scaled(x, groups)
             penalty = 0.5 * _dot(px, x).double()
             new_f = torch.where(moved, obj.cross_entropy(z) + penalty, f)
         else:
-            z = torch.addcmul(z, zp, taken[:, None, :, None])
+            z = torch.addcmul(z, zp, taken[..., None, None])
             px = torch.addcmul(px, pp, taken[..., None])
             t = taken.double()
             penalty = penalty + t * (c1 + t * c2)
-        new_g = obj.gradient(z, groups) + px
+        new_g = obj.gradient(z, groups).add_(px)
         y_vec = new_g - g
         sy = _dot(s_vec, y_vec)
         valid = moved & (sy > 1e-10)
@@ -409,9 +407,9 @@ def _batched_lbfgs(
             pairs.pop(0)
         n_iter[groups] += moved.long()
         f, g = new_f, new_g
-        active = moved & ~stalled & (g.abs().amax(-1) > gtol)
+        active = moved & ~stalled & (_max_abs(g) > gtol)
     retire(torch.ones(len(groups), dtype=torch.bool, device=device))
-    return result, n_iter, converged
+    return result, result_z, n_iter, converged
 
 
 #: The preconditioner's rank (leading principal directions per layer) and the softmax curvature
@@ -421,30 +419,32 @@ PRECONDITION_RANK = 32
 PRECONDITION_CURVATURE = 0.1
 
 
-def _principal_basis(X: Tensor, XT: Tensor | None, lam: float) -> tuple[Tensor, Tensor] | None:
-    """Leading right singular vectors ``B`` ``[L, d, r]`` of every layer of ``X`` (``XT``: its
-    transpose, or None) and ``shrink`` ``[L, r]`` such that ``I + B diag(shrink) B^T`` scales the
-    curvature ``c e_i + lam`` along direction i down to that of the r-th.
+def _principal_basis(X: Tensor, lam: float) -> tuple[Tensor, Tensor] | None:
+    """Leading right singular vectors ``B`` ``[L, D, r]`` of every layer of ``X`` and ``shrink``
+    ``[L, r]`` such that ``I + B diag(shrink) B^T`` scales the curvature ``c e_i + lam`` along
+    direction i down to that of the r-th.
 
-    A randomised range finder with one power iteration, products in ``X``'s dtype and a fixed
-    seed (the same basis every run).
+    A randomised range finder (one power iteration, products in ``X``'s dtype, a fixed seed:
+    the same basis every run), then Rayleigh-Ritz on the found range.
     """
     r = PRECONDITION_RANK
-    L, N, d = X.shape
-    if r == 0 or min(N, d) <= 2 * r:
+    L, N, D = X.shape
+    if r == 0 or min(N, D) <= 2 * r:
         return None
     generator = torch.Generator(device=X.device).manual_seed(0)
-    XT = X.mT if XT is None else XT
 
-    def times(A: Tensor, Q: Tensor) -> Tensor:
-        return torch.bmm(A, Q.to(X.dtype)).float()
+    def times(Q: Tensor) -> Tensor:  # X Q
+        return torch.bmm(X, Q.to(X.dtype)).float()
+
+    def times_transposed(Q: Tensor) -> Tensor:  # X^T Q, without a transposed copy of X
+        return torch.bmm(Q.mT.to(X.dtype), X).float().mT
 
     omega = torch.randn(L, N, r + 8, generator=generator, device=X.device)
-    Q = torch.linalg.qr(times(XT, omega)).Q  # [L, d, q]
-    Q = torch.linalg.qr(times(XT, times(X, Q))).Q
-    _, s, vh = torch.linalg.svd(times(X, Q), full_matrices=False)
-    basis = torch.bmm(Q, vh.mT)[..., :r]
-    e = s[:, :r].square() / N
+    Q = torch.linalg.qr(times_transposed(times(times_transposed(omega)))).Q  # [L, D, r + 8]
+    XQ = times(Q)
+    e, v = torch.linalg.eigh(XQ.mT @ XQ)  # ascending
+    basis = torch.bmm(Q, v.flip(-1)[..., :r])
+    e = e.flip(-1)[:, :r].clamp_min(0) / N
     c = PRECONDITION_CURVATURE
     return basis, (c * e[:, -1:] + lam) / (c * e + lam) - 1
 
@@ -452,7 +452,10 @@ def _principal_basis(X: Tensor, XT: Tensor | None, lam: float) -> tuple[Tensor, 
 #: On CPU, layers are solved in chunks whose bfloat16 states (and their transpose) fit in about
 #: this many bytes, which stay in cache across iterations (measured on a 2-core Xeon, the
 #: benchmark's ``full`` condition: 2.0 s with 2 layers per chunk, 2.4 s with 8, 2.8 s with 29).
-CPU_CHUNK_BYTES = 24 << 20
+#: On CPU, layers are solved in chunks whose bfloat16 states fit in about this many bytes
+#: (measured on a 2-core Xeon, the benchmark's ``full`` condition, one thread: 2.16 s with
+#: 1 layer per chunk, 1.82 s with 2, 1.95 s with 4, 2.25 s with 8).
+CPU_CHUNK_BYTES = 12 << 20
 
 
 def _layers_per_chunk(X: Tensor, requested: int | None) -> int:
@@ -462,8 +465,12 @@ def _layers_per_chunk(X: Tensor, requested: int | None) -> int:
         return requested
     if X.device.type != "cpu":
         return X.shape[0]
-    per_layer = X.shape[1] * X.shape[2] * 2 * 2  # bfloat16 states and their transpose
+    per_layer = X.shape[1] * X.shape[2] * 2  # bfloat16 states
     return max(1, min(X.shape[0], CPU_CHUNK_BYTES // per_layer))
+
+
+def _aligned(width: int, multiple: int = 32) -> int:
+    return -(-width // multiple) * multiple
 
 
 def fit_linear_stack(
@@ -481,7 +488,7 @@ def fit_linear_stack(
     """Fit one multinomial logistic regression per (layer, seed) with a batched L-BFGS.
 
     Args:
-        X: states ``[L, N, d]`` (any float dtype; not modified).
+        X: states ``[L, N, d]`` (any float dtype and strides; not modified).
         y: labels ``[N]`` or ``[S, N]`` in ``0..n_classes-1``.
         train: ``[S, N]`` bool, the training rows of each seed.
         n_classes: ``K``.
@@ -493,51 +500,68 @@ def fit_linear_stack(
         layers_per_chunk: layers solved together (all seeds of a layer always are); None = all
             on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Results do not depend
             on it: every problem runs its own L-BFGS.
+
+    The returned stack also holds the logits of all ``N`` rows (``logits``), from the final
+    float32 evaluation, so predicting the rows it was fitted on costs no further product.
     """
     L, N, d = X.shape
-    train = train.to(X.device).bool()
+    device = X.device
+    train = train.to(device).bool()
     S, K = train.shape[0], n_classes
-    y = _labels_per_seed(y.to(X.device), S, N)
+    y = _labels_per_seed(y.to(device), S, N)
     _check_inputs(X, train, K, y)
-    mean, scale = standardization(X, train)
     n_train = train.sum(1).float()
     lam = 1.0 / (C * n_train)  # [S]
-    onehot = torch.nn.functional.one_hot(y.T, K).float()
-    weight = (train / n_train[:, None]).float()
-    warm = bf16_is_fast(X.device) if bf16_warmup is None else bf16_warmup
-    coef = torch.empty(L, S, K, d, device=X.device)
-    intercept = torch.empty(L, S, K, device=X.device)
-    n_iter = torch.zeros(L, S, dtype=torch.long, device=X.device)
-    converged = torch.zeros(L, S, dtype=torch.bool, device=X.device)
+    onehot = torch.nn.functional.one_hot(y, K).float().transpose(1, 2)  # [S, K, N]
+    weight = (train / n_train[:, None]).float()[:, None]  # [S, 1, N]
+    warm = bf16_is_fast(device) if bf16_warmup is None else bf16_warmup
+    D = _aligned(d + 1)  # features, the bias column, zero padding
     step = _layers_per_chunk(X, layers_per_chunk)
+    mean = torch.empty(L, S, d, dtype=torch.float64, device=device)
+    scale = torch.empty_like(mean)
+    coef = torch.empty(L, S, K, d, device=device)
+    intercept = torch.empty(L, S, K, device=device)
+    logits = torch.empty(L, S, N, K, device=device)
+    n_iter = torch.zeros(L, S, dtype=torch.long, device=device)
+    converged = torch.zeros(L, S, dtype=torch.bool, device=device)
+    # Buffers reused by every chunk (fresh pages cost as much as a pass over them).
+    Xp_all = torch.zeros(min(step, L), N, D, device=device)
+    Xp_all[..., d] = 1.0
+    Xb_all = Xp_all.to(torch.bfloat16) if warm else None
     for lo in range(0, L, step):
         part = slice(lo, min(L, lo + step))
-        Xp, mu, sd = _precondition(X[part], mean[part], scale[part])
-        zeros = torch.zeros(*sd.shape[:2], 1, device=X.device)
-        penalty = torch.cat([lam[:, None] * sd.square(), zeros], -1)[:, :, None, :]
-        theta = torch.zeros(len(Xp), S, K * (d + 1), device=X.device)
-        if warm:
-            Xb = Xp.to(torch.bfloat16)
-            XTb = _transposed(Xb) if Xb.device.type == "cpu" else None
-            basis = _principal_basis(Xb, XTb, float(lam.min()))
-            rough = _LinearObjective(Xb, XTb, onehot, weight, penalty, basis)
-            theta, n_iter[part], _ = _batched_lbfgs(
+        G = part.stop - part.start
+        Xp = Xp_all[:G]
+        Xb = None if Xb_all is None else Xb_all[:G]
+        mean[part], scale[part], mu, sd = _preconditioned(X, part, train, Xp, Xb)
+        penalty = torch.zeros(G, S, 1, D, device=device)
+        penalty[..., :d] = (lam[:, None] * sd.square())[:, :, None]
+        theta = torch.zeros(G, S, K * D, device=device)
+        if Xb is not None:
+            basis = _principal_basis(Xb, float(lam.min()))
+            rough = _LinearObjective(Xb, onehot, weight, penalty, basis)
+            theta, _, n_iter[part], _ = _batched_lbfgs(
                 rough, theta, max_iter=max_iter, gtol=tol, exact=False
             )
-            del rough, Xb, XTb
         else:
-            basis = _principal_basis(Xp, None, float(lam.min()))
-        # The float32 polish takes a few iterations: not worth a transposed copy.
-        objective = _LinearObjective(Xp, None, onehot, weight, penalty, basis)
-        theta, polish, converged[part] = _batched_lbfgs(
+            basis = _principal_basis(Xp, float(lam.min()))
+        objective = _LinearObjective(Xp, onehot, weight, penalty, basis)
+        theta, z, polish, converged[part] = _batched_lbfgs(
             objective, theta, max_iter=max_iter, gtol=tol
         )
         n_iter[part] += polish
-        V = theta.view(len(Xp), S, K, d + 1)
+        logits[part] = z.transpose(2, 3)
+        V = theta.view(G, S, K, D)
         coef[part] = V[..., :d] * sd[:, :, None, :]
         intercept[part] = V[..., d] + (V[..., :d] * mu[:, :, None, :]).sum(-1)
     return LinearStack(
-        mean=mean, scale=scale, coef=coef, intercept=intercept, n_iter=n_iter, converged=converged
+        mean=mean,
+        scale=scale,
+        coef=coef,
+        intercept=intercept,
+        n_iter=n_iter,
+        converged=converged,
+        logits=logits,
     )
 
 
@@ -648,7 +672,6 @@ def fit_mlp_stack(
         raise ValueError(f"need {S} seeds and {L} layer ids, got {len(seeds)} and {len(layer_ids)}")
     y = _labels_per_seed(y.to(device), S, N)
     _check_inputs(X, train, K, y)
-    mean, scale = standardization(X, train)
     if layers_per_chunk is not None and layers_per_chunk < 1:
         raise ValueError(f"layers_per_chunk must be >= 1, got {layers_per_chunk}")
     if layers_per_chunk is None and device.type == "cpu":
@@ -658,13 +681,17 @@ def fit_mlp_stack(
     trainer = _MLPTrainer(
         y, train, K, seeds, hidden, alpha, lr, batch_size, max_epochs, tol, n_iter_no_change
     )
-    parts = []
+    parts, means, scales = [], [], []
+    buffer = torch.empty(step, N, d, device=device)
     for lo in range(0, L, step):
         part = slice(lo, min(L, lo + step))
-        Xp, mu, sd = _precondition(X[part], mean[part], scale[part])
+        Xp = buffer[: part.stop - lo]
+        mean, scale, mu, sd = _preconditioned(X, part, train, Xp)
         parts.append(trainer.fit(Xp, mu, sd, layer_ids[part], progress, on_epoch))
-        del Xp
+        means.append(mean)
+        scales.append(scale)
     w1, b1, w2, b2, epochs = (torch.cat(t) for t in zip(*parts, strict=True))
+    mean, scale = torch.cat(means), torch.cat(scales)
     return MLPStack(mean=mean, scale=scale, w1=w1, b1=b1, w2=w2, b2=b2, n_iter=epochs)
 
 

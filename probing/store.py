@@ -206,8 +206,9 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
     return dict(header.get("__metadata__", {}))
 
 
-def memmap_states(path: str | os.PathLike[str]) -> np.ndarray:
-    """The ``states`` tensor of a safetensors file as a read-only memory map (no copy)."""
+def memmap_states(path: str | os.PathLike[str], mode: str = "r") -> np.ndarray:
+    """The ``states`` tensor of a safetensors file as a memory map (no copy): read-only, or
+    with ``mode="c"`` copy-on-write (writable in memory, the file never changes)."""
     path = Path(path)
     header, data_start = _read_header(path)
     info = header.get(STATES_KEY)
@@ -216,7 +217,7 @@ def memmap_states(path: str | os.PathLike[str]) -> np.ndarray:
     return np.memmap(
         path,
         dtype=np.dtype(_NUMPY_DTYPES[info["dtype"]]),
-        mode="r",
+        mode=mode,
         offset=data_start + int(info["data_offsets"][0]),
         shape=tuple(info["shape"]),
     )

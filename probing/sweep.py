@@ -232,28 +232,49 @@ def _num_states(store: Store, condition: str) -> int:
 
 
 def _load_layers(store: Store, condition: str, layers: Sequence[int]):
-    """``[L, N, d]`` float32 torch tensor of the chosen layers; refuses NaN or inf."""
+    """``[L, N, d]`` torch tensor of the chosen layers: a memory-mapped view of the states file
+    (consecutive layers: nothing is read before the fits need it) or a copy of the chosen ones.
+
+    NaN and inf are refused by the fits (``probing.probes.NonFiniteStates``, turned into a
+    message naming the file, layer and sample by ``_bad_states``), in the pass they make anyway.
+    """
     import torch
 
-    states = memmap_states(_states_file(store, condition))
+    states = memmap_states(_states_file(store, condition), mode="c")
     if states.shape[0] != len(store.index):
         raise ValueError(
             f"{store.path}/{condition}.safetensors has {states.shape[0]} rows; "
             f"the index has {len(store.index)}"
         )
-    X = torch.empty(len(layers), states.shape[0], states.shape[2], dtype=torch.float32)
-    for pos, layer in enumerate(layers):  # one strided read of the file per layer, no other copy
-        X[pos].numpy()[...] = states[:, layer]
-    del states
-    # A float32 sum is finite only if every state is (it may also overflow: then look closer).
-    if not (bool(X.sum().isfinite()) or bool(torch.isfinite(X).all())):
-        layer_pos, row, _ = (int(i) for i in (~torch.isfinite(X)).nonzero()[0])
-        raise ValueError(
-            f"{store.path}/{condition}.safetensors has NaN or infinite states "
-            f"(first at layer {layers[layer_pos]}, sample {store.index['sample_id'].iloc[row]!r}); "
-            "re-extract this store"
-        )
-    return X
+    X = torch.from_numpy(states).permute(1, 0, 2)  # [L + 1, N, d], a view
+    if list(layers) == list(range(layers[0], layers[-1] + 1)):
+        return X[layers[0] : layers[-1] + 1]
+    return X[list(layers)]
+
+
+def _bad_states(store: Store, condition: str, layer: int) -> ValueError:
+    """The error for a layer whose states a fit refused: where the first NaN or inf is."""
+    column = memmap_states(_states_file(store, condition))[:, layer]
+    where = f"{store.path}/{condition}.safetensors"
+    bad = np.flatnonzero(~np.isfinite(column).all(1))
+    if len(bad) == 0:
+        return ValueError(f"{where} has states too large to standardise at layer {layer}")
+    return ValueError(
+        f"{where} has NaN or infinite states (first at layer {layer}, "
+        f"sample {store.index['sample_id'].iloc[bad[0]]!r}); re-extract this store"
+    )
+
+
+@contextlib.contextmanager
+def _refusing_bad_states(store: Store, condition: str, layers: Sequence[int]) -> Iterator[None]:
+    """Turn a fit's ``NonFiniteStates`` into ``_bad_states``'s error (``layers``: the layer
+    ids of the states being fitted)."""
+    from probing.probes import NonFiniteStates
+
+    try:
+        yield
+    except NonFiniteStates as error:
+        raise _bad_states(store, condition, layers[error.layer]) from None
 
 
 def make_splits(
@@ -364,7 +385,8 @@ def _fit_predict(probe: str, X, y, task: _Task, layers, config: SweepConfig, on_
             n_iter_no_change=m.n_iter_no_change,
             on_epoch=on_epoch,
         )
-    return stack.predict(X).cpu().numpy(), stack.n_iter.cpu().numpy()
+    logits = stack.logits if probe == "linear" else stack.decision_function(X)
+    return logits.argmax(-1).cpu().numpy(), stack.n_iter.cpu().numpy()
 
 
 def _metric_rows(model, condition, probe, layers, config: SweepConfig, task: _Task, pred, control):
@@ -512,7 +534,8 @@ def sweep(
                     bar.set_postfix_str(f"{where} epoch {epoch}", refresh=False)
 
                 Xs = X if layers == wanted else X[[wanted.index(layer) for layer in layers]]
-                pred, n_iter = _fit_predict(probe, Xs, task.y, task, layers, config, on_epoch)
+                with _refusing_bad_states(store, condition, layers):
+                    pred, n_iter = _fit_predict(probe, Xs, task.y, task, layers, config, on_epoch)
                 iterations[f"{store.model}/{condition}/{probe}"] = {
                     "mean": round(float(n_iter.mean()), 2),
                     "max": int(n_iter.max()),

@@ -145,7 +145,7 @@ def test_principal_basis_spans_the_leading_singular_vectors():
     V, _ = np.linalg.qr(rng.normal(size=(200, 200)))
     s = np.concatenate([np.linspace(50, 20, r), np.linspace(2, 0.1, 200 - r)])
     A = (U[:, :200] * s) @ V.T
-    basis, shrink = probes._principal_basis(torch.from_numpy(A).float()[None], None, 1e-3)
+    basis, shrink = probes._principal_basis(torch.from_numpy(A).float()[None], 1e-3)
     assert basis.shape == (1, 200, r)
     torch.testing.assert_close(basis[0].T @ basis[0], torch.eye(r), atol=1e-4, rtol=0)
     cosines = np.linalg.svd(V[:, :r].T @ basis[0].double().numpy(), compute_uv=False)

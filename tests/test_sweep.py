@@ -319,11 +319,16 @@ def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
     save_store(tmp_path / "inf", info, index, {"full": bad})
     with pytest.raises(ValueError, match="NaN or infinite"):
         sweep([tmp_path / "inf"], None, SweepConfig(seeds=(41,)), progress=False)
-    # Huge but finite states overflow a float32 sum: loaded as they are, not refused.
+    # Huge but finite states (their squares overflow float32) are read as they are and probed.
     bad[:, 2, :] = 3e38
+    bad[::2, 2, 0] = -3e38
     save_store(tmp_path / "huge", info, index, {"full": bad})
     X = _load_layers(open_store(tmp_path / "huge"), "full", [0, 2, 4])
     np.testing.assert_array_equal(X.numpy(), bad[:, [0, 2, 4]].transpose(1, 0, 2))
+    config = SweepConfig(seeds=(41,), layers="2", probes=("linear",))
+    huge = sweep([tmp_path / "huge"], None, config, progress=False).results.set_index("metric")
+    # Only feature 0 varies, and not with the label: the probe falls back to the majority class.
+    assert huge.loc["accuracy", "value"] == pytest.approx(huge.loc["chance_majority", "value"])
     with pytest.raises(ValueError, match="layer 9 is out of range"):
         sweep([store_a], None, SweepConfig(layers="9"), progress=False)
     # Keep, for the two support pairs, only the phrasings seed 41 holds out: no training rows.
