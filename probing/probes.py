@@ -255,21 +255,30 @@ class _LinearObjective:
             (2, 3), dtype=f64
         )
 
+    def curvature(self, prob: Tensor, zp: Tensor) -> Tensor:
+        """``p^T H p`` ``[G, S]`` of the cross-entropy along a direction whose logits are
+        ``zp``, at softmax probabilities ``prob``: the weighted variance of ``zp`` under them."""
+        centred = zp - (prob * zp).sum(2, keepdim=True)
+        return (prob * centred.square_()).sum(2, keepdim=True).mul_(self.weight).sum(
+            (2, 3), dtype=torch.float64
+        )
+
     def scaled(self, v: Tensor, groups: Tensor) -> Tensor:
         """``pen * v`` ``[G, S, M]``: penalty gradient at ``v``; the penalty is ``v . that / 2``."""
         _, pen = self._select(groups)
         G, S, _, D = pen.shape
         return (pen * v.view(G, S, -1, D)).view_as(v)
 
-    def gradient(self, z: Tensor, groups: Tensor) -> Tensor:
-        """Gradient ``[G, S, K * D]`` of the cross-entropy at logits ``z``."""
+    def gradient(self, z: Tensor, groups: Tensor) -> tuple[Tensor, Tensor]:
+        """Gradient ``[G, S, K * D]`` of the cross-entropy at logits ``z``, and the softmax."""
         X, _ = self._select(groups)
         G, N, D = X.shape
         S, K = self.target.shape[:2]
         e = (z - z.amax(2, keepdim=True)).exp_()
-        residual = e.mul_(self.weight / e.sum(2, keepdim=True)).sub_(self.target)
+        prob = e.div_(e.sum(2, keepdim=True))
+        residual = (prob * self.weight).sub_(self.target)
         grad = torch.bmm(residual.view(G, S * K, N).to(self.dtype), X)
-        return grad.float().view(G, S, K * D)
+        return grad.float().view(G, S, K * D), prob
 
 def bf16_is_fast(device: torch.device) -> bool:
     """Whether bfloat16 products beat float32 here: CPUs with native BF16 support."""
@@ -297,15 +306,16 @@ def _batched_lbfgs(
     """Minimise independent smooth convex problems ``theta[g, s]`` (``theta``: ``[G, S, M]``).
 
     ``obj`` gives, for the groups (layers) listed in ``groups``, the linear map to logits, the
-    cross-entropy and its gradient at given logits, the penalty's gradient (``scaled``) and the
-    initial inverse Hessian (``precondition``). Each problem keeps its own curvature pairs, Armijo
-    backtracking step and stopping test (max |gradient| <= ``gtol``, or a relative decrease of
-    the loss <= ``ftol``), so the result is that of one L-BFGS run per problem; groups whose
+    cross-entropy, its gradient and its curvature along a direction at given logits, the
+    penalty's gradient (``scaled``) and the initial inverse Hessian (``precondition``). Each
+    problem keeps its own curvature pairs, line search (Armijo backtracking from the Newton step
+    along the direction) and stopping test (max |gradient| <= ``gtol``, or a relative decrease
+    of the loss <= ``ftol``), so the result is that of one L-BFGS run per problem; groups whose
     problems have all stopped are dropped from later evaluations. Trial points of the line
     search reuse the logits of the step direction, so an iteration costs two products, or three
     with ``exact`` (logits recomputed at each new point instead of updated: no drift, for the
-    final phase whose stopping test must hold on the exact objective).
-    A failed line search (float32 precision exhausted) also stops a problem. Returns
+    final phase whose stopping test must hold on the exact objective; it also handles logits
+    in float64). A failed line search (precision exhausted) also stops a problem. Returns
     ``theta``, its logits (exact with ``exact``), ``n_iter [G, S]`` and ``converged [G, S]``
     (False only where ``max_iter`` ran out).
     """
@@ -316,12 +326,16 @@ def _batched_lbfgs(
     converged = torch.zeros(G, S, dtype=torch.bool, device=device)
     groups = torch.arange(G, device=device)
     x = theta.clone()
-    z = obj.logits(x, groups)
+    # In float64 the exact phase's line search compares trial points without float32 rounding
+    # noise, which stopped it above the optimum (at up to 2.6x gtol in the tests' problems).
+    lift = torch.float64 if exact else torch.float32
+    z = obj.logits(x, groups).to(lift)
     result_z = torch.empty_like(z)
     px = obj.scaled(x, groups)  # penalty gradient; the penalty is px . x / 2
     penalty = 0.5 * _dot(px, x).double()
     f = obj.cross_entropy(z) + penalty
-    g = obj.gradient(z, groups).add_(px)
+    g, prob = obj.gradient(z, groups)
+    g.add_(px)
     active = _max_abs(g) > gtol
     pairs: list[tuple[Tensor, Tensor, Tensor]] = []  # (s, y, rho); rho = 0 marks a skipped pair
     gamma = torch.ones(G, S, device=device)
@@ -331,15 +345,15 @@ def _batched_lbfgs(
         result_z[groups[done]] = z[done]
         converged[groups[done]] = ~active[done]
 
-    for it in range(max_iter):
+    for _ in range(max_iter):
         alive = active.any(1)
         if not bool(alive.any()):
             break
         if int((~alive).sum()) >= max(1, len(groups) // 10):
             retire(~alive)
             keep = alive.nonzero().squeeze(1)
-            state = (x, z, px, penalty, f, g, active, gamma)
-            x, z, px, penalty, f, g, active, gamma = (t[keep] for t in state)
+            state = (x, z, prob, px, penalty, f, g, active, gamma)
+            x, z, prob, px, penalty, f, g, active, gamma = (t[keep] for t in state)
             pairs = [(s[keep], yv[keep], rho[keep]) for s, yv, rho in pairs]
             groups = groups[keep]
         q = g.clone()
@@ -359,12 +373,10 @@ def _batched_lbfgs(
             p = torch.where(uphill[..., None], -g, p)
             gtp = _dot(g, p)
         # Along x + t p: logits z + t zp, penalty + t c1 + t^2 c2 (no product per trial).
-        zp, pp = obj.logits(p, groups), obj.scaled(p, groups)
+        zp, pp = obj.logits(p, groups).to(lift), obj.scaled(p, groups)
         c1, c2 = _dot(px, p).double(), 0.5 * _dot(pp, p).double()
-        if it == 0:
-            step = (1.0 / torch.linalg.vector_norm(g, 1, -1)).clamp(max=1.0)
-        else:
-            step = torch.ones_like(gtp)
+        # First trial: the Newton step along p (15% fewer iterations than 1 on the benchmark).
+        step = (-gtp.double() / (obj.curvature(prob, zp) + 2 * c2).clamp_min(1e-30)).float()
         taken = torch.zeros_like(step)
         new_f = f
         pending = active.clone()
@@ -383,11 +395,11 @@ def _batched_lbfgs(
                 break
             step = torch.where(pending, step * 0.5, step)
         moved = active & ~pending  # a stopped problem is never pending, so takes no step
-        stalled = (f - new_f <= ftol * f.abs().clamp_min(1.0)) & (it > 0)  # 1st step: unscaled
+        stalled = f - new_f <= ftol * f.abs().clamp_min(1.0)
         s_vec = p.mul_(taken[..., None])
         x.add_(s_vec)
         if exact:  # no rounding carried over from earlier steps: one more product
-            z, px = obj.logits(x, groups), obj.scaled(x, groups)
+            z, px = obj.logits(x, groups).to(lift), obj.scaled(x, groups)
             penalty = 0.5 * _dot(px, x).double()
             new_f = torch.where(moved, obj.cross_entropy(z) + penalty, f)
         else:
@@ -395,7 +407,8 @@ def _batched_lbfgs(
             px = torch.addcmul(px, pp, taken[..., None])
             t = taken.double()
             penalty = penalty + t * (c1 + t * c2)
-        new_g = obj.gradient(z, groups).add_(px)
+        new_g, prob = obj.gradient(z, groups)
+        new_g.add_(px)
         y_vec = new_g - g
         sy = _dot(s_vec, y_vec)
         valid = moved & (sy > 1e-10)

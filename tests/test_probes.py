@@ -98,15 +98,34 @@ def test_batched_linear_equals_separate_fits(bf16_warmup):
             coef, intercept = stack.coef[layer, seed].double(), stack.intercept[layer, seed]
             f, grad = objective_and_gradient(Z, yy, coef.numpy(), intercept.double().numpy())
             f_ref, _ = objective_and_gradient(Z, yy, lr.coef_, lr.intercept_)
-            # Stopped at max |gradient| <= tol, or where float32 logits no longer resolve the
-            # loss's decrease (relative 1e-9; on these problems at |g| <= 2.5e-5). Then the
-            # objective is within |g|^2 / (2 lambda) ~ 1e-7 of the optimum and the coefficients
-            # within |g| / lambda ~ 1e-2 of the scale (lambda = 1 / n_train).
-            assert grad <= 3 * tol
+            # Stopped at max |gradient| <= tol as the solver measures it (with float32 products;
+            # the float64 gradient may be slightly larger). Then the objective is within about
+            # |g|^2 / (2 lambda) ~ 1e-7 of the optimum and the coefficients within
+            # |g| / lambda ~ 1e-2 of the scale (lambda = 1 / n_train).
+            assert grad <= 1.2 * tol
             assert 0 <= f - f_ref + 1e-12 and f - f_ref < 1e-7
             assert np.abs(coef.numpy() - lr.coef_).max() < 1e-2 * np.abs(lr.coef_).max()
-    pred = stack.predict(torch.from_numpy(X).float())
-    assert pred.shape == (3, 2, X.shape[1])
+    # The logits kept from the final float32 evaluation are those of the fitted coefficients.
+    raw = stack.decision_function(torch.from_numpy(X).float())
+    assert raw.shape == stack.logits.shape == (3, 2, X.shape[1], 4)
+    torch.testing.assert_close(stack.logits, raw, rtol=0, atol=1e-4 * float(raw.abs().max()))
+    assert bool((stack.logits.argmax(-1) == raw.argmax(-1)).all())
+
+
+def test_curvature_is_the_second_derivative_along_a_direction():
+    """``p^T H p`` of the cross-entropy against a central finite difference (float64)."""
+    rng = np.random.default_rng(4)
+    G, S, K, N = 2, 3, 5, 40
+    z, zp = (torch.from_numpy(rng.normal(size=(G, S, K, N)) * 3) for _ in range(2))
+    y = torch.from_numpy(rng.integers(0, K, (S, N)))
+    weight = torch.from_numpy(rng.random((S, 1, N)))
+    onehot = torch.nn.functional.one_hot(y, K).double().transpose(1, 2)
+    obj = probes._LinearObjective(torch.zeros(G, N, 8, dtype=torch.float64), onehot, weight, None)
+    prob = torch.softmax(z, 2)
+    h = 1e-4  # float64: truncation and rounding errors both about 1e-8 relative
+    ce = obj.cross_entropy
+    second = (ce(z + h * zp) - 2 * ce(z) + ce(z - h * zp)) / h**2
+    torch.testing.assert_close(obj.curvature(prob, zp), second, rtol=1e-5, atol=0)
 
 
 def anisotropic(n=400, d=160, k=4, rank=24, seed=0):
