@@ -290,7 +290,7 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _max_abs(a: Tensor) -> Tensor:
-    return torch.linalg.vector_norm(a, float("inf"), -1)
+    return a.abs().amax(-1)  # 10x faster than vector_norm(a, inf) here
 
 
 def _batched_lbfgs(
@@ -312,11 +312,11 @@ def _batched_lbfgs(
     along the direction) and stopping test (max |gradient| <= ``gtol``, or a relative decrease
     of the loss <= ``ftol``), so the result is that of one L-BFGS run per problem; groups whose
     problems have all stopped are dropped from later evaluations. Trial points of the line
-    search reuse the logits of the step direction, so an iteration costs two products, or three
-    with ``exact`` (logits recomputed at each new point instead of updated: no drift, for the
-    final phase whose stopping test must hold on the exact objective; it also handles logits
-    in float64). A failed line search (precision exhausted) also stops a problem. Returns
-    ``theta``, its logits (exact with ``exact``), ``n_iter [G, S]`` and ``converged [G, S]``
+    search, and the next point, reuse the logits of the step direction, so an iteration costs
+    two products. With ``exact`` (the final phase, whose stopping test must hold on the
+    float32 objective) logits are handled in float64. A failed line search (precision
+    exhausted) also stops a problem. Returns
+    ``theta``, its logits, ``n_iter [G, S]`` and ``converged [G, S]``
     (False only where ``max_iter`` ran out).
     """
     G, S, _ = theta.shape
@@ -398,15 +398,10 @@ def _batched_lbfgs(
         stalled = f - new_f <= ftol * f.abs().clamp_min(1.0)
         s_vec = p.mul_(taken[..., None])
         x.add_(s_vec)
-        if exact:  # no rounding carried over from earlier steps: one more product
-            z, px = obj.logits(x, groups).to(lift), obj.scaled(x, groups)
-            penalty = 0.5 * _dot(px, x).double()
-            new_f = torch.where(moved, obj.cross_entropy(z) + penalty, f)
-        else:
-            z = torch.addcmul(z, zp, taken[..., None, None])
-            px = torch.addcmul(px, pp, taken[..., None])
-            t = taken.double()
-            penalty = penalty + t * (c1 + t * c2)
+        z = torch.addcmul(z, zp, taken[..., None, None])
+        px = torch.addcmul(px, pp, taken[..., None])
+        t = taken.double()
+        penalty = penalty + t * (c1 + t * c2)
         new_g, prob = obj.gradient(z, groups)
         new_g.add_(px)
         y_vec = new_g - g
@@ -432,6 +427,15 @@ PRECONDITION_RANK = 32
 PRECONDITION_CURVATURE = 0.1
 
 
+def _orthonormal(A: Tensor) -> Tensor:
+    """An orthonormal basis of the columns of every ``A`` ``[L, n, k]`` (Cholesky QR in
+    float64: several times faster than ``torch.linalg.qr`` on thin matrices, which is also
+    slower on two threads than on one)."""
+    A = A.double()
+    R = torch.linalg.cholesky(A.mT @ A, upper=True)
+    return torch.linalg.solve_triangular(R, A, upper=True, left=False).float()
+
+
 def _principal_basis(X: Tensor, lam: float) -> tuple[Tensor, Tensor] | None:
     """Leading right singular vectors ``B`` ``[L, D, r]`` of every layer of ``X`` and ``shrink``
     ``[L, r]`` such that ``I + B diag(shrink) B^T`` scales the curvature ``c e_i + lam`` along
@@ -453,7 +457,7 @@ def _principal_basis(X: Tensor, lam: float) -> tuple[Tensor, Tensor] | None:
         return torch.bmm(Q.mT.to(X.dtype), X).float().mT
 
     omega = torch.randn(L, N, r + 8, generator=generator, device=X.device)
-    Q = torch.linalg.qr(times_transposed(times(times_transposed(omega)))).Q  # [L, D, r + 8]
+    Q = _orthonormal(times_transposed(times(times_transposed(omega))))  # [L, D, r + 8]
     XQ = times(Q)
     e, v = torch.linalg.eigh(XQ.mT @ XQ)  # ascending
     basis = torch.bmm(Q, v.flip(-1)[..., :r])

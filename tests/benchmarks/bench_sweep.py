@@ -15,6 +15,10 @@ It prints the accuracy agreement and, on its last line, both times and the ratio
 Run (a few minutes for the linear part; the MLP loop takes long on 2 cores, see --sklearn-mlp):
 
     .venv/bin/python tests/benchmarks/bench_sweep.py [--skip-mlp] [--sklearn-mlp-layers 0,14,28]
+        [--threads 1,2] [--sklearn-threads 1]
+
+``--threads`` may list several thread counts for our sweep (each is timed and compared with
+the one scikit-learn loop, run with ``--sklearn-threads``: by default the first of them).
 
 ``--sklearn-mlp-layers`` fits the ``MLPClassifier`` loop on those layers only and scales its
 time to all 29 (stated in the output); accuracy is compared on those layers.
@@ -155,17 +159,28 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument(
         "--threads",
+        default=None,
+        metavar="N[,N...]",
+        help="torch threads for our sweep, one timing each; default: 1 on machines with 2 cores "
+        "or fewer (the sweep's own default), else all",
+    )
+    parser.add_argument(
+        "--sklearn-threads",
         type=int,
         default=None,
         metavar="N",
-        help="threads for both sides (torch for ours, BLAS for sklearn); default: 1 on machines "
-        "with 2 cores or fewer (the sweep's own default), else all",
+        help="BLAS threads for the scikit-learn loop; default: the first of --threads",
     )
     args = parser.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_sweep_"))
     cpus = os.cpu_count() or 1
-    threads = args.threads or (1 if cpus <= 2 else torch.get_num_threads())
-    print(f"threads {threads} (both sides), cpus {cpus}, load {os.getloadavg()}, workdir {work}")
+    default = 1 if cpus <= 2 else torch.get_num_threads()
+    counts = [int(t) for t in args.threads.split(",")] if args.threads else [default]
+    sk_threads = args.sklearn_threads or counts[0]
+    print(
+        f"threads: ours {counts}, scikit-learn {sk_threads}; cpus {cpus}, "
+        f"load {os.getloadavg()}, workdir {work}"
+    )
 
     index = make_index()
     start = time.perf_counter()
@@ -185,16 +200,23 @@ def main() -> None:
 
     parts = []
     if not args.skip_linear:
-        t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
-        print(f"linear, ours: {t_ours:.1f} s; L-BFGS iterations {iters}")
-        t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, threads)
-        print(
-            f"linear, sklearn loop ({len(CONDITIONS) * N_STATES * len(SEEDS)} fits): {t_sk:.1f} s"
-        )
-        print(f"linear accuracy agreement: {agreement(acc_ours, acc_sk)}")
-        parts.append(f"linear: ours {t_ours:.1f} s vs sklearn {t_sk:.1f} s ({t_sk / t_ours:.1f}x)")
+        timed = []
+        for threads in counts:
+            t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
+            print(f"linear, ours ({threads} threads): {t_ours:.1f} s; L-BFGS iterations {iters}")
+            timed.append((threads, t_ours, acc_ours))
+        t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, sk_threads)
+        fits = len(CONDITIONS) * N_STATES * len(SEEDS)
+        print(f"linear, sklearn loop ({fits} fits, {sk_threads} threads): {t_sk:.1f} s")
+        for threads, t_ours, acc_ours in timed:
+            print(f"linear accuracy agreement ({threads} threads): {agreement(acc_ours, acc_sk)}")
+            parts.append(
+                f"linear: ours {t_ours:.1f} s ({threads} thr.) vs sklearn {t_sk:.1f} s "
+                f"({sk_threads} thr.) ({t_sk / t_ours:.1f}x)"
+            )
 
     if not args.skip_mlp:
+        threads = counts[0]
         m_ours, macc_ours, miters = ours(store, "mlp", work / "mlp", threads)
         print(f"mlp, ours: {m_ours:.1f} s; epochs {miters}")
         sk_layers = (
@@ -202,7 +224,7 @@ def main() -> None:
             if args.sklearn_mlp_layers == "all"
             else [int(x) for x in args.sklearn_mlp_layers.split(",")]
         )
-        m_sk, macc_sk = sklearn_loop(store, "mlp", sk_layers, splits, threads)
+        m_sk, macc_sk = sklearn_loop(store, "mlp", sk_layers, splits, sk_threads)
         scale = N_STATES / len(sk_layers)
         note = "" if scale == 1 else f" (measured on layers {sk_layers}, x{scale:.2f} for all)"
         m_sk *= scale
