@@ -87,16 +87,20 @@ def _preconditioned(
     low: Tensor | None = None,
     block: int = 256,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Precondition raw states and measure every seed's training statistics, in one pass.
+    """Standardise raw states by the first seed's training statistics, and measure every seed's.
 
-    Each layer ``layers`` of ``X`` ``[L, N, d]`` (``G`` of them) is shifted and scaled per
-    feature by a frame (mean and std of about 256 of the first seed's training rows) and
-    written as float32 into ``out[..., :d]`` (and, as bfloat16, into ``low[..., :d]`` if
-    given). Returns ``mean, scale`` ``[G, S, d]`` (float64), each seed's training mean
-    and std of the raw features (a constant feature gets scale 1, as in ``StandardScaler``), and
-    ``mu, sd`` (float32), the same statistics in the frame's coordinates (near 0 and 1): the
-    z-scores are ``(out - mu) / sd``. Moments of a block of rows are float32 products, the
-    blocks added in float64. Raises ``NonFiniteStates`` on NaN or infinite states.
+    Each layer ``layers`` of ``X`` ``[L, N, d]`` (``G`` of them) is written as float32 into
+    ``out[..., :d]`` (and, as bfloat16, into ``low[..., :d]`` if given) as the first seed's
+    z-scores. Returns ``mean, scale`` ``[G, S, d]`` (float64), each seed's training mean and
+    std of the raw features (a constant feature gets scale 1, as in ``StandardScaler``), and
+    ``mu, sd`` (float32), the same statistics in the coordinates of ``out`` (0 and 1 for the
+    first seed, near them for the others): the z-scores are ``(out - mu) / sd``.
+
+    Two passes over ``out`` in blocks of rows: the first writes the states in a rough frame
+    (mean and std of 64 of the first seed's training rows, in float64: no overflow on huge
+    states) and takes every seed's moments there (float32 products, blocks added in float64);
+    the second moves them to the first seed's exact frame (which saves L-BFGS iterations).
+    Raises ``NonFiniteStates`` on NaN or infinite states.
     """
     _, N, d = X.shape
     G = layers.stop - layers.start
@@ -104,12 +108,12 @@ def _preconditioned(
     weights = train.float()
     weights /= weights.sum(1, keepdim=True)  # [S, N]
     first = train[0].nonzero().squeeze(1)
-    sample = first[:: max(1, len(first) // 256)]
+    sample = first[:: max(1, len(first) // 64)]
     mean = torch.empty(G, S, d, dtype=torch.float64, device=X.device)
     scale, mu, sd = torch.empty_like(mean), torch.empty_like(mean), torch.empty_like(mean)
     for layer in range(G):
-        x = X[layers.start + layer]
-        ref = x.index_select(0, sample).double()  # float64: no overflow on huge states
+        x, xp = X[layers.start + layer], out[layer, :, :d]
+        ref = x.index_select(0, sample).double()
         shift = ref.mean(0)
         unit = ref.sub_(shift).square_().mean(0).sqrt_()  # 30x faster than Tensor.std here
         shift, unit = shift.float(), torch.where(unit > 0, unit, 1.0).float()
@@ -117,20 +121,25 @@ def _preconditioned(
         m1 = torch.zeros(S, d, dtype=torch.float64, device=X.device)
         m2 = torch.zeros_like(m1)
         for lo in range(0, N, block):
-            xp = out[layer, lo : lo + block, :d]
-            torch.sub(x[lo : lo + block], shift, out=xp).mul_(inverse)
-            if low is not None:
-                low[layer, lo : lo + block, :d] = xp
+            rows = xp[lo : lo + block]
+            torch.sub(x[lo : lo + block], shift, out=rows).mul_(inverse)
             w = weights[:, lo : lo + block]
-            m1 += (w @ xp).double()
-            m2 += (w @ xp.square()).double()
+            m1 += (w @ rows).double()
+            m2 += (w @ rows.square()).double()
         if not bool((m1.isfinite() & m2.isfinite()).all()):
             raise NonFiniteStates(layers.start + layer)
         unit = unit.double()
         mean[layer] = shift.double() + unit * m1
         std = unit * (m2 - m1.square()).clamp_min(0).sqrt()
         scale[layer] = torch.where(std <= 1e-8 * mean[layer].abs().clamp_min(1.0), 1.0, std)
-        mu[layer], sd[layer] = m1, scale[layer] / unit
+        # The first seed's frame, in the rough frame's coordinates, and every seed in it.
+        centre, width = m1[0], scale[layer, 0] / unit
+        mu[layer], sd[layer] = (m1 - centre) / width, scale[layer] / unit / width
+        centre, inverse = centre.float(), (1.0 / width).float()
+        for lo in range(0, N, block):
+            rows = xp[lo : lo + block].sub_(centre).mul_(inverse)
+            if low is not None:
+                low[layer, lo : lo + block, :d] = rows
     return mean, scale, mu.float(), sd.float()
 
 
