@@ -13,13 +13,14 @@ Two levels:
 Both standardise every feature with the training rows' mean and standard deviation (per layer and
 seed). The linear probe minimises the objective of scikit-learn's ``LogisticRegression(C=C)`` on
 standardised features, ``mean CE + ||W||^2 / (2 C n)`` (bias not penalised), with a batched
-L-BFGS that keeps every problem's own curvature pairs, step and stopping test. Its initial
-inverse Hessian is preconditioned along each layer's leading principal directions (half the
-iterations on anisotropic states), a line search costs no extra product over the states, and on
-CPUs with native bfloat16 it first runs on bfloat16 products, then polishes in float32. The MLP
-(one ReLU layer of 512) follows ``MLPClassifier``'s loss, initialisation, Adam and stopping rule.
-On CPU, layers are processed in cache-sized chunks; on a GPU all layers and seeds of a condition
-go in one pass.
+L-BFGS that keeps every problem's own curvature pairs, step and stopping test. It works on the
+first seed's z-scores, with an initial inverse Hessian that flattens each layer's leading
+principal directions (half the iterations on anisotropic states); its line search costs no
+product over the states and starts from the Newton step along the direction; on CPUs with
+native bfloat16 it first runs on bfloat16 products, then polishes in float32. The MLP (one ReLU
+layer of 512) follows ``MLPClassifier``'s loss, initialisation, Adam and stopping rule. On CPU,
+layers are processed in cache-sized chunks; on a GPU all layers and seeds of a condition go in
+one pass.
 
 Example:
     >>> import numpy as np
@@ -475,12 +476,9 @@ def _principal_basis(X: Tensor, lam: float) -> tuple[Tensor, Tensor] | None:
     return basis, (c * e[:, -1:] + lam) / (c * e + lam) - 1
 
 
-#: On CPU, layers are solved in chunks whose bfloat16 states (and their transpose) fit in about
-#: this many bytes, which stay in cache across iterations (measured on a 2-core Xeon, the
-#: benchmark's ``full`` condition: 2.0 s with 2 layers per chunk, 2.4 s with 8, 2.8 s with 29).
 #: On CPU, layers are solved in chunks whose bfloat16 states fit in about this many bytes
-#: (measured on a 2-core Xeon, the benchmark's ``full`` condition, one thread: 2.16 s with
-#: 1 layer per chunk, 1.82 s with 2, 1.95 s with 4, 2.25 s with 8).
+#: (measured on a 2-core Xeon, the benchmark's ``full`` condition, one thread: 1.60 s with
+#: 1 layer per chunk, 1.47 s with 2, 1.54 s with 4, 1.93 s with 8).
 CPU_CHUNK_BYTES = 12 << 20
 
 
@@ -524,8 +522,10 @@ def fit_linear_stack(
         bf16_warmup: first solve with bfloat16 products, then polish in float32 from there
             (same optimum, fewer float32 passes); None = where bfloat16 is fast (``bf16_is_fast``).
         layers_per_chunk: layers solved together (all seeds of a layer always are); None = all
-            on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Results do not depend
-            on it: every problem runs its own L-BFGS.
+            on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Every problem runs its
+            own L-BFGS, so the chunking (like the thread count) changes results only through
+            the rounding of the batched products (on the benchmark store: coefficients within
+            the solver's tolerance of each other, 99.6% of predictions equal).
 
     The returned stack also holds the logits of all ``N`` rows (``logits``), from the final
     float32 evaluation, so predicting the rows it was fitted on costs no further product.
