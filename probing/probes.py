@@ -438,12 +438,17 @@ PRECONDITION_CURVATURE = 0.1
 
 
 def _orthonormal(A: Tensor) -> Tensor:
-    """An orthonormal basis of the columns of every ``A`` ``[L, n, k]`` (Cholesky QR in
-    float64: several times faster than ``torch.linalg.qr`` on thin matrices, which is also
-    slower on two threads than on one)."""
-    A = A.double()
-    R = torch.linalg.cholesky(A.mT @ A, upper=True)
-    return torch.linalg.solve_triangular(R, A, upper=True, left=False).float()
+    """An orthonormal basis of the columns of every ``A`` ``[L, n, k]``: Cholesky QR, twice, in
+    float64 (several times faster than ``torch.linalg.qr`` on thin matrices, which is also
+    slower on two threads than on one), or Householder QR where the columns are (nearly)
+    linearly dependent, e.g. states with few distinct rows."""
+    Q = A.double()
+    for _ in range(2):
+        R, info = torch.linalg.cholesky_ex(Q.mT @ Q, upper=True)
+        if bool(info.any()):
+            return torch.linalg.qr(A).Q
+        Q = torch.linalg.solve_triangular(R, Q, upper=True, left=False)
+    return Q.float()
 
 
 def _principal_basis(X: Tensor, lam: float) -> tuple[Tensor, Tensor] | None:

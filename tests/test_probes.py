@@ -173,6 +173,16 @@ def test_principal_basis_spans_the_leading_singular_vectors():
     assert float(shrink[0, -1]) == 0.0 and bool((shrink[0, :-1] < 0).all())
 
 
+def test_orthonormal_spans_the_columns_also_when_they_are_dependent():
+    """Cholesky QR where it is well posed, Householder QR where it is not (rank 20 of 40)."""
+    A = np.random.default_rng(5).normal(size=(2, 300, 40))
+    A[1, :, 20:] = A[1, :, :20] @ np.random.default_rng(6).normal(size=(20, 20))
+    Q = probes._orthonormal(torch.from_numpy(A).float()).double().numpy()
+    for q, a in zip(Q, A, strict=True):
+        np.testing.assert_allclose(q.T @ q, np.eye(40), atol=1e-5)
+        assert np.abs(a - q @ (q.T @ a)).max() < 1e-5 * np.abs(a).max()  # spans A's columns
+
+
 def test_training_statistics_ignore_test_rows():
     X, y = planted()
     train = np.zeros(len(y), bool)
