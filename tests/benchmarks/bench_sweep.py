@@ -19,6 +19,8 @@ Run (a few minutes for the linear part; the MLP loop takes long on 2 cores, see 
 
 ``--threads`` may list several thread counts for our sweep (each is timed and compared with
 the one scikit-learn loop, run with ``--sklearn-threads``: by default the first of them).
+``--repeat N`` times every linear run N times and reports the fastest (all times are printed):
+on a shared machine memory bandwidth varies from run to run.
 
 ``--sklearn-mlp-layers`` fits the ``MLPClassifier`` loop on those layers only and scales its
 time to all 29 (stated in the output); accuracy is compared on those layers.
@@ -157,6 +159,7 @@ def main() -> None:
     parser.add_argument("--skip-linear", action="store_true")
     parser.add_argument("--sklearn-mlp-layers", default="all", metavar="LIST")
     parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--repeat", type=int, default=1, metavar="N")
     parser.add_argument(
         "--threads",
         default=None,
@@ -202,12 +205,22 @@ def main() -> None:
     if not args.skip_linear:
         timed = []
         for threads in counts:
-            t_ours, acc_ours, iters = ours(store, "linear", work / "linear", threads)
-            print(f"linear, ours ({threads} threads): {t_ours:.1f} s; L-BFGS iterations {iters}")
+            runs = [ours(store, "linear", work / "linear", threads) for _ in range(args.repeat)]
+            t_ours, acc_ours, iters = min(runs, key=lambda run: run[0])
+            print(
+                f"linear, ours ({threads} threads): {t_ours:.1f} s "
+                f"(runs {[round(run[0], 1) for run in runs]}); L-BFGS iterations {iters}"
+            )
             timed.append((threads, t_ours, acc_ours))
-        t_sk, acc_sk = sklearn_loop(store, "linear", layers, splits, sk_threads)
+        runs = [
+            sklearn_loop(store, "linear", layers, splits, sk_threads) for _ in range(args.repeat)
+        ]
+        t_sk, acc_sk = min(runs, key=lambda run: run[0])
         fits = len(CONDITIONS) * N_STATES * len(SEEDS)
-        print(f"linear, sklearn loop ({fits} fits, {sk_threads} threads): {t_sk:.1f} s")
+        print(
+            f"linear, sklearn loop ({fits} fits, {sk_threads} threads): {t_sk:.1f} s "
+            f"(runs {[round(run[0], 1) for run in runs]})"
+        )
         for threads, t_ours, acc_ours in timed:
             print(f"linear accuracy agreement ({threads} threads): {agreement(acc_ours, acc_sk)}")
             parts.append(
