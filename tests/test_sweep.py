@@ -17,7 +17,7 @@ from probing.stats import (
 )
 from probing.store import open_store, save_store
 from probing.sweep import MLPSettings, SweepConfig, _load_layers, parse_layers, sweep
-from prompts.splits import held_out_phrasings
+from prompts.splits import held_out_phrasings, split_samples
 
 N_STATES, D = 5, 16  # hidden states 0..4
 FAST_MLP = MLPSettings(hidden=32, lr=0.01, max_epochs=20)
@@ -329,6 +329,13 @@ def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
     huge = sweep([tmp_path / "huge"], None, config, progress=False).results.set_index("metric")
     # Only feature 0 varies, and not with the label: the probe falls back to the majority class.
     assert huge.loc["accuracy", "value"] == pytest.approx(huge.loc["chance_majority", "value"])
+    # One huge value among ordinary ones (on a test row, outside the frame's sample) overflows
+    # float32 once standardised: refused, by name.
+    bad = encode(index, {}, 0)
+    bad[np.flatnonzero(split_samples(index, 41, "phrase")[1])[0], 2, 3] = 3e38
+    save_store(tmp_path / "spike", info, index, {"full": bad})
+    with pytest.raises(ValueError, match=r"spike/full.safetensors has states too large .* layer 2"):
+        sweep([tmp_path / "spike"], None, config, progress=False)
     with pytest.raises(ValueError, match="layer 9 is out of range"):
         sweep([store_a], None, SweepConfig(layers="9"), progress=False)
     # Keep, for the two support pairs, only the phrasings seed 41 holds out: no training rows.
