@@ -269,8 +269,11 @@ class _LinearObjective:
         """``p^T H p`` ``[G, S]`` of the cross-entropy along a direction whose logits are
         ``zp``, at softmax probabilities ``prob``: the weighted variance of ``zp`` under them."""
         centred = zp - (prob * zp).sum(2, keepdim=True)
-        return (prob * centred.square_()).sum(2, keepdim=True).mul_(self.weight).sum(
-            (2, 3), dtype=torch.float64
+        return (
+            (prob * centred.square_())
+            .sum(2, keepdim=True)
+            .mul_(self.weight)
+            .sum((2, 3), dtype=torch.float64)
         )
 
     def scaled(self, v: Tensor, groups: Tensor) -> Tensor:
@@ -289,6 +292,7 @@ class _LinearObjective:
         residual = (prob * self.weight).sub_(self.target)
         grad = torch.bmm(residual.view(G, S * K, N).to(self.dtype), X)
         return grad.float().view(G, S, K * D), prob
+
 
 def bf16_is_fast(device: torch.device) -> bool:
     """Whether bfloat16 products beat float32 here: CPUs with native BF16 support."""
@@ -325,9 +329,8 @@ def _batched_lbfgs(
     search, and the next point, reuse the logits of the step direction, so an iteration costs
     two products. With ``exact`` (the final phase, whose stopping test must hold on the
     float32 objective) logits are handled in float64. A failed line search (precision
-    exhausted) also stops a problem. Returns
-    ``theta``, its logits, ``n_iter [G, S]`` and ``converged [G, S]``
-    (False only where ``max_iter`` ran out).
+    exhausted) also stops a problem. Returns ``theta``, its logits, ``n_iter [G, S]`` and
+    ``converged [G, S]`` (False only where ``max_iter`` ran out).
     """
     G, S, _ = theta.shape
     device = theta.device
@@ -385,7 +388,7 @@ def _batched_lbfgs(
         # Along x + t p: logits z + t zp, penalty + t c1 + t^2 c2 (no product per trial).
         zp, pp = obj.logits(p, groups).to(lift), obj.scaled(p, groups)
         c1, c2 = _dot(px, p).double(), 0.5 * _dot(pp, p).double()
-        # First trial: the Newton step along p (15% fewer iterations than 1 on the benchmark).
+        # First trial: the Newton step along p (12-16% fewer iterations than 1 on the benchmark).
         step = (-gtp.double() / (obj.curvature(prob, zp) + 2 * c2).clamp_min(1e-30)).float()
         taken = torch.zeros_like(step)
         new_f = f
@@ -529,8 +532,9 @@ def fit_linear_stack(
         layers_per_chunk: layers solved together (all seeds of a layer always are); None = all
             on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Every problem runs its
             own L-BFGS, so the chunking (like the thread count) changes results only through
-            the rounding of the batched products (on the benchmark store: coefficients within
-            the solver's tolerance of each other, 99.6% of predictions equal).
+            the rounding of the batched products (4 layers of the benchmark store, 1 or 2 per
+            chunk: coefficients up to 8% of their scale apart, as two solutions within ``tol``
+            may be; 99.6% of predictions equal).
 
     The returned stack also holds the logits of all ``N`` rows (``logits``), from the final
     float32 evaluation, so predicting the rows it was fitted on costs no further product.
