@@ -183,6 +183,39 @@ def test_orthonormal_spans_the_columns_also_when_they_are_dependent():
         assert np.abs(a - q @ (q.T @ a)).max() < 1e-5 * np.abs(a).max()  # spans A's columns
 
 
+def test_adam_steps_follow_mlpclassifiers_update():
+    """sklearn's Adam (eps outside the bias correction) per problem, each with its own step
+    count; a frozen problem keeps its parameters and moments exactly. Gradients and moments are
+    so small that sqrt(v) is comparable to eps, where the two placements of eps differ."""
+    rng = np.random.default_rng(7)
+    shapes = [(2, 3, 6, 4), (2, 3, 4)]
+    params = [torch.from_numpy(rng.normal(size=sh) * 1e-4).float() for sh in shapes]
+    grads = [torch.from_numpy(rng.normal(size=sh) * 1e-8).float() for sh in shapes]
+    moments = [
+        torch.from_numpy(np.abs(rng.normal(size=sh)) * scale).float()
+        for sh in shapes
+        for scale in (1e-9, 1e-17)  # m, v
+    ]
+    steps = torch.tensor([[1.0, 3.0, 3.0], [7.0, 1.0, 2.0]])
+    stepping = torch.tensor([[True, True, False], [True, True, True]])
+    before = [t.clone() for t in (*params, *moments)]
+    lr, b1, b2, eps = 1e-3, 0.9, 0.999, 1e-8
+    probes._adam_steps(params, grads, moments, steps, stepping, lr, b1, b2, eps)
+    for i, (p0, g) in enumerate(zip(before[:2], grads, strict=True)):
+        m0, v0 = before[2 + 2 * i].double(), before[3 + 2 * i].double()
+        g = g.double()
+        m, v = b1 * m0 + (1 - b1) * g, b2 * v0 + (1 - b2) * g**2
+        t = steps.double().view(2, 3, *([1] * (g.dim() - 2)))
+        update = -lr * (1 - b2**t).sqrt() / (1 - b1**t) * m / (v.sqrt() + eps)
+        on = stepping.view(t.shape)
+        moved = params[i].double() - p0.double()  # small parameters: float32 resolves the update
+        torch.testing.assert_close(moved, torch.where(on, update, 0.0), rtol=1e-3, atol=1e-9)
+        torch.testing.assert_close(
+            moments[2 * i].double(), torch.where(on, m, m0), rtol=1e-5, atol=0
+        )
+        assert torch.equal(params[i][0, 2], p0[0, 2])  # frozen: untouched, bit for bit
+
+
 def test_training_statistics_ignore_test_rows():
     X, y = planted()
     train = np.zeros(len(y), bool)
