@@ -825,7 +825,7 @@ class _MLPTrainer:
                 for w, g in zip(params[::2], grads[::2], strict=True):
                     g.addcmul_(w, decay)
                 loss = data.detach() + 0.5 * alpha * sq / n_valid
-                epoch_loss += loss.detach().double() * n_valid.double()
+                epoch_loss += loss.double() * n_valid.double()
                 steps += stepping.float()
                 _adam_steps(params, grads, moments, steps, stepping, lr, beta1, beta2, eps)
             epoch_loss /= n_train
