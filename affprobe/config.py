@@ -1,0 +1,281 @@
+"""Dataclass configs as the one source of every default, and the CLI flags generated from them.
+
+A config field declares its flag through :func:`option` (help text, metavar, choices, a parser
+for the command-line string). :func:`add_config_arguments` turns a config (a class or an
+instance, whose values become the defaults) into ``argparse`` flags, nested configs included,
+and :func:`config_from_arguments` builds the config back from the parsed namespace. Two leaves
+that map to the same flag (``--device`` of the extraction and of the sweep inside a run config)
+share it when their defaults agree.
+
+Example:
+    >>> from dataclasses import dataclass
+    >>> @dataclass
+    ... class Demo:
+    ...     seeds: tuple[int, ...] = option((41, 42), help="one split per seed")
+    ...     resume: bool = option(True, help="continue a partial run")
+    >>> parser = argparse.ArgumentParser()
+    >>> spec = add_config_arguments(parser, Demo)
+    >>> config_from_arguments(spec, parser.parse_args(["--seeds", "1,2,3", "--no-resume"]))
+    Demo(seeds=(1, 2, 3), resume=False)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+_MISSING = dataclasses.MISSING
+
+
+def option(
+    default: Any = _MISSING,
+    *,
+    help: str,
+    metavar: str | None = None,
+    choices: Sequence[Any] | None = None,
+    parse: Callable[[str], Any] | None = None,
+    flag: str | None = None,
+    cli: bool = True,
+    required: bool = False,
+    default_factory: Callable[[], Any] | None = None,
+) -> Any:
+    """A dataclass field that carries its command-line flag.
+
+    Args:
+        default: the default value (the single source: flags and functions read it here).
+        help: the flag's help text.
+        metavar, choices: as in ``argparse``.
+        parse: turns the command-line string into the field's value (inferred from the type
+            for ``str``, ``int``, ``float``, optional ones and tuples of ``str``/``int``).
+        flag: the flag name when it is not ``--<field-name-with-dashes>``.
+        cli: False keeps the field off the command line (set from Python only).
+        required: the flag must be given.
+        default_factory: for a nested config field.
+    """
+    metadata = {
+        "help": help,
+        "metavar": metavar,
+        "choices": None if choices is None else tuple(choices),
+        "parse": parse,
+        "flag": flag,
+        "cli": cli,
+        "required": required,
+    }
+    if default_factory is not None:
+        return field(default_factory=default_factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+def nested(
+    factory: Callable[[], Any],
+    *,
+    prefix: str | None = None,
+    exclude: Iterable[str] = (),
+    cli: bool = True,
+) -> Any:
+    """A nested config field. Its leaves get flags ``--<prefix><leaf>`` (``prefix`` defaults to
+    ``<field-name>-``; ``""`` flattens them); ``exclude`` names leaves kept off the CLI."""
+    return field(
+        default_factory=factory,
+        metadata={"nested": True, "prefix": prefix, "exclude": tuple(exclude), "cli": cli},
+    )
+
+
+def split_list(text: str) -> tuple[str, ...]:
+    """``"a, b,c"`` -> ``("a", "b", "c")``."""
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """``"41,42,43"`` -> ``(41, 42, 43)``, with an error naming the text."""
+    try:
+        return tuple(int(part) for part in split_list(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """``"525,525,320,240"`` -> floats, with an error naming the text."""
+    try:
+        return tuple(float(part) for part in split_list(text))
+    except ValueError:
+        message = f"expected comma-separated numbers, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
+@dataclass(frozen=True)
+class Leaf:
+    """One command-line option: where it sits in the config and how it is parsed."""
+
+    path: tuple[str, ...]
+    flag: str
+    dest: str
+    default: Any
+    kind: str  # "bool", "value"
+    parse: Callable[[str], Any] | None
+    help: str
+    metavar: str | None
+    choices: tuple[Any, ...] | None
+    required: bool
+
+
+@dataclass
+class ConfigSpec:
+    """The flags a config was given on a parser; :func:`config_from_arguments` reads them."""
+
+    config: Any
+    leaves: list[Leaf]
+
+    @property
+    def flags(self) -> list[str]:
+        return [leaf.flag for leaf in self.leaves]
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], True
+    return tp, False
+
+
+def _parser_for(tp: Any, where: str) -> Callable[[str], Any]:
+    base, _ = _unwrap_optional(tp)
+    if base in (str, int, float):
+        return base
+    if typing.get_origin(base) is tuple:
+        item = typing.get_args(base)[0]
+        if item is str:
+            return split_list
+        if item is int:
+            return int_list
+        if item is float:
+            return float_list
+    raise TypeError(f"config field {where} of type {tp} needs an explicit parse= in option()")
+
+
+def _leaves(
+    config: Any, path: tuple[str, ...], prefix: str, exclude: frozenset[str]
+) -> list[Leaf]:
+    cls = config if isinstance(config, type) else type(config)
+    hints = typing.get_type_hints(cls)
+    out: list[Leaf] = []
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        if not meta.get("cli", True) or f.name in exclude:
+            continue
+        value = _default(config, f)
+        if meta.get("nested"):
+            sub_prefix = meta.get("prefix")
+            sub_prefix = f"{f.name.replace('_', '-')}-" if sub_prefix is None else sub_prefix
+            out += _leaves(value, (*path, f.name), prefix + sub_prefix,
+                           frozenset(meta.get("exclude", ())))
+            continue
+        if "help" not in meta:
+            raise TypeError(f"config field {cls.__name__}.{f.name} has no option() (help text)")
+        flag = "--" + prefix + (meta.get("flag") or f.name.replace("_", "-"))
+        tp, _ = _unwrap_optional(hints[f.name])
+        kind = "bool" if tp is bool else "value"
+        parse = None if kind == "bool" else (meta.get("parse") or _parser_for(hints[f.name],
+                                                                             f.name))
+        out.append(
+            Leaf(
+                path=(*path, f.name),
+                flag=flag,
+                dest=flag[2:].replace("-", "_"),
+                default=value,
+                kind=kind,
+                parse=parse,
+                help=meta["help"],
+                metavar=meta.get("metavar"),
+                choices=meta.get("choices"),
+                required=bool(meta.get("required")),
+            )
+        )
+    return out
+
+
+def _default(config: Any, f: dataclasses.Field) -> Any:
+    if not isinstance(config, type):
+        return getattr(config, f.name)
+    if f.default is not _MISSING:
+        return f.default
+    if f.default_factory is not _MISSING:
+        return f.default_factory()
+    return None
+
+
+def add_config_arguments(
+    parser: argparse.ArgumentParser,
+    config: Any,
+    *,
+    exclude: Iterable[str] = (),
+    prefix: str = "",
+) -> ConfigSpec:
+    """Add a flag for every field of ``config`` (a dataclass or an instance: its values are the
+    defaults); ``exclude`` names top-level fields to leave out. Returns the spec to read back."""
+    leaves = _leaves(config, (), prefix, frozenset(exclude))
+    seen: dict[str, Leaf] = {}
+    for leaf in leaves:
+        if leaf.flag in seen:
+            first = seen[leaf.flag]
+            if first.default != leaf.default or first.kind != leaf.kind:
+                raise ValueError(
+                    f"flag {leaf.flag} is shared by {'.'.join(first.path)} (default "
+                    f"{first.default!r}) and {'.'.join(leaf.path)} (default {leaf.default!r}); "
+                    "give them the same default or distinct flags"
+                )
+            continue
+        seen[leaf.flag] = leaf
+        help_text = leaf.help
+        if leaf.kind == "bool":
+            action = argparse.BooleanOptionalAction if leaf.default else "store_true"
+            parser.add_argument(leaf.flag, dest=leaf.dest, action=action,
+                                default=bool(leaf.default), help=help_text)
+            continue
+        shown = leaf.default
+        if isinstance(shown, tuple):
+            shown = ",".join(str(v) for v in shown)
+        if shown is not None and not leaf.required:
+            help_text = f"{help_text} (default: {shown})"
+        parser.add_argument(
+            leaf.flag,
+            dest=leaf.dest,
+            type=leaf.parse,
+            default=None if leaf.required else leaf.default,
+            metavar=leaf.metavar,
+            choices=leaf.choices,
+            required=leaf.required,
+            help=help_text.replace("%", "%%"),
+        )
+    return ConfigSpec(config=config, leaves=leaves)
+
+
+def _replace(config: Any, path: tuple[str, ...], value: Any) -> Any:
+    head, *rest = path
+    if rest:
+        value = _replace(getattr(config, head), tuple(rest), value)
+    return dataclasses.replace(config, **{head: value})
+
+
+def config_from_arguments(spec: ConfigSpec, args: argparse.Namespace, **overrides: Any) -> Any:
+    """The config ``spec`` was built from, with every flag's parsed value (and ``overrides``,
+    top-level field values set by the caller) filled in. Every field needs a default."""
+    base = spec.config
+    config = base() if isinstance(base, type) else dataclasses.replace(base)
+    for leaf in spec.leaves:
+        config = _replace(config, leaf.path, getattr(args, leaf.dest))
+    return dataclasses.replace(config, **overrides) if overrides else config
+
+
+def config_fields(config: Any, *, exclude: Iterable[str] = ()) -> list[tuple[str, ...]]:
+    """Every leaf field path of a config that is meant to have a flag (``cli`` not False)."""
+    return [leaf.path for leaf in _leaves(config, (), "", frozenset(exclude))]

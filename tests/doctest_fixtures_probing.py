@@ -1,0 +1,6 @@
+"""Session fixtures for the probing half's docstring examples (see the root ``conftest.py``).
+
+``DOCTEST_FIXTURES`` lists the names a doctest may mention.
+"""
+
+DOCTEST_FIXTURES: tuple[str, ...] = ()
