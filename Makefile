@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 export HF_HUB_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: demo test lint install
+.PHONY: demo test test-fast lint install
 
 install: $(STAMP)
 
@@ -18,8 +18,13 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/probe demo
 
+# The whole suite: tests/core, tests/probing, tests/segmentation and the packages' doctests.
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+
+# The fast tier: everything not marked slow.
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -14,7 +14,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-pytest_plugins = ("tests.doctest_fixtures_probing", "tests.doctest_fixtures_segmentation")
+pytest_plugins = (
+    "tests.doctest_fixtures_core",
+    "tests.doctest_fixtures_probing",
+    "tests.doctest_fixtures_segmentation",
+)
 
 #: Names a doctest may use; each is a session fixture of one of the plugins above.
 DOCTEST_FIXTURES: set[str] = set()

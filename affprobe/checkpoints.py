@@ -43,8 +43,9 @@ def resolve_checkpoint(
         cache_dir: a Hugging Face hub cache other than the default one.
 
     Example:
-        >>> resolve_checkpoint("/models/qwen3-vl-2b")  # doctest: +SKIP
-        PosixPath('/models/qwen3-vl-2b')
+        >>> (scratch / "psi0" / "ckpt").mkdir(parents=True)
+        >>> resolve_checkpoint(scratch, subfolder="psi0/ckpt") == scratch / "psi0" / "ckpt"
+        True
     """
     tried: list[str] = []
     local = Path(source).expanduser()

@@ -48,8 +48,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
 
     Example:
-        >>> with atomic_path(out / "states.safetensors") as tmp:  # doctest: +SKIP
-        ...     save_file(tensors, tmp)
+        >>> with atomic_path(scratch / "notes.txt") as tmp:
+        ...     _ = tmp.write_text("complete")
+        >>> sorted(p.name for p in scratch.iterdir())
+        ['notes.txt']
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

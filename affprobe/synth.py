@@ -272,7 +272,9 @@ def render_dataset(
     temporary folder beside ``out`` and renamed at the end, so ``out`` is complete or absent.
 
     Example:
-        >>> root = render_dataset("synth", 2, 3, height=96, width=128)  # doctest: +SKIP
+        >>> root = render_dataset(scratch / "synth", 2, 1, height=24, width=32, progress=False)
+        >>> len(list((root / "tools").iterdir())), (root / "category_split.txt").is_file()
+        (34, True)
     """
     from tqdm import tqdm
 

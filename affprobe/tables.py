@@ -27,36 +27,28 @@ from typing import Any
 
 from affprobe.io import write_text
 
-# Order matters: the characters LaTeX treats specially first, then the Unicode symbols, whose
-# replacements contain such characters.
-_LATEX_SPECIAL = (
-    ("\\", r"\textbackslash{}"),
-    ("&", r"\&"),
-    ("%", r"\%"),
-    ("$", r"\$"),
-    ("#", r"\#"),
-    ("_", r"\_"),
-    ("{", r"\{"),
-    ("}", r"\}"),
-)
-_LATEX_SYMBOLS = (
-    ("±", r"$\pm$"),
-    ("–", "--"),
-    ("—", "--"),
-    ("°", r"$^\circ$"),
-    ("Δ", r"$\Delta$"),
-    ("≤", r"$\leq$"),
-)
+# One pass, character by character, so no replacement is escaped again.
+_LATEX = str.maketrans({
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "±": r"$\pm$",
+    "–": "--",
+    "—": "--",
+    "°": r"$^\circ$",
+    "Δ": r"$\Delta$",
+    "≤": r"$\leq$",
+})
 
 
 def latex_escape(text: Any) -> str:
     """``text`` with LaTeX's special characters escaped and ±, –, —, °, Δ, ≤ as LaTeX."""
-    out = str(text)
-    for char, repl in _LATEX_SPECIAL:
-        out = out.replace(char, repl)
-    for char, repl in _LATEX_SYMBOLS:
-        out = out.replace(char, repl)
-    return out
+    return str(text).translate(_LATEX)
 
 
 @dataclass

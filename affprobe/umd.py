@@ -12,9 +12,9 @@ Layout (Myers et al., ICRA 2015), under ``root`` or ``root/part-affordance-datas
 A name in the split file may be an instance folder (``knife_01``) or a whole category (``knife``).
 
 Example:
-    >>> ds = UMDDataset(root)  # doctest: +SKIP
-    >>> frame = ds.frames(split="test", categories=["mug"])[0]  # doctest: +SKIP
-    >>> ds.read_depth(frame).dtype, ds.intrinsics.matrix().shape  # doctest: +SKIP
+    >>> ds = UMDDataset(umd_root)
+    >>> frame = ds.frames(split="test", categories=["mug"])[0]
+    >>> ds.read_depth(frame).dtype, ds.intrinsics.matrix().shape
     (dtype('float32'), (3, 3))
 """
 
@@ -462,8 +462,8 @@ def pick_images(
     its frames, so 4 images of a category with 2 instances take 2 from each.
 
     Example:
-        >>> images = pick_images(default_image_root(), per_category=4)  # doctest: +SKIP
-        >>> len(images), sum(len(v) for v in images.values())  # doctest: +SKIP
+        >>> images = pick_images(umd_root, per_category=4)
+        >>> len(images), sum(len(v) for v in images.values())
         (17, 68)
     """
     if per_category < 1:

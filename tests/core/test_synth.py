@@ -90,6 +90,7 @@ def test_ray_casting_matches_closed_form_sphere_box_and_cup() -> None:
 # Rendering.
 
 
+@pytest.mark.slow
 def test_full_size_render_is_byte_deterministic(tmp_path: Path) -> None:
     kwargs = dict(instances_per_category=1, frames_per_instance=1, categories=("mug", "saw"),
                   progress=False)
@@ -220,6 +221,7 @@ def test_render_dataset_refuses_non_empty_out_and_cleans_up_on_failure(tmp_path:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]  # no partial output
 
 
+@pytest.mark.slow
 def test_default_image_root_renders_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("AFFPROBE_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(synth, "DEFAULT_SET", SynthConfig(2, 2, 0, 48, 64))
