@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import argparse
 
+from affprobe.config import add_config_arguments, config_from_arguments
+from affprobe.synth import SynthConfig
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     synth = subparsers.add_parser(
@@ -14,13 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "layout, plus exact per-pixel normals (_normals.npy). Same seed, same bytes.",
     )
     synth.add_argument("--out", required=True, help="output folder (must be absent or empty)")
-    synth.add_argument("--instances-per-category", type=int, default=2, metavar="N")
-    synth.add_argument("--frames-per-instance", type=int, default=3, metavar="M")
-    synth.add_argument("--seed", type=int, default=0)
-    synth.add_argument("--height", type=int, default=480)
-    synth.add_argument("--width", type=int, default=640)
     synth.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    synth.set_defaults(func=_synth)
+    synth.set_defaults(func=_synth, spec=add_config_arguments(synth, SynthConfig))
 
     check = subparsers.add_parser(
         "check-taxonomy",
@@ -37,14 +35,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _synth(args: argparse.Namespace) -> int:
     from affprobe.synth import render_dataset
 
+    config = config_from_arguments(args.spec, args)
     root = render_dataset(
         args.out,
-        instances_per_category=args.instances_per_category,
-        frames_per_instance=args.frames_per_instance,
-        seed=args.seed,
-        height=args.height,
-        width=args.width,
+        instances_per_category=config.instances_per_category,
+        frames_per_instance=config.frames_per_instance,
+        seed=config.seed,
+        height=config.height,
+        width=config.width,
         progress=not args.no_progress,
+        categories=config.categories,
     )
     print(f"wrote {root}")
     return 0

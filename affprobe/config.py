@@ -237,9 +237,11 @@ def add_config_arguments(
         seen[leaf.flag] = leaf
         help_text = leaf.help
         if leaf.kind == "bool":
-            action = argparse.BooleanOptionalAction if leaf.default else "store_true"
+            # A bool defaulting to None is three-way: unset (None), --flag, --no-flag.
+            unset = leaf.default is None
+            action = argparse.BooleanOptionalAction if leaf.default or unset else "store_true"
             parser.add_argument(leaf.flag, dest=leaf.dest, action=action,
-                                default=bool(leaf.default), help=help_text)
+                                default=None if unset else bool(leaf.default), help=help_text)
             continue
         shown = leaf.default
         if isinstance(shown, tuple):

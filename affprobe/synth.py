@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from affprobe.config import option
 from affprobe.io import cache_dir, write_run_info
 from affprobe.synth_geometry import (
     Part,
@@ -52,12 +53,13 @@ _SHADOW_OFFSET = 1e-4  # metres along the normal, so a shadow ray does not hit i
 class SynthConfig:
     """What :func:`render_dataset` renders (written to ``run.json`` beside the frames)."""
 
-    instances_per_category: int = 2
-    frames_per_instance: int = 3
-    seed: int = 0
-    height: int = UMD_HEIGHT
-    width: int = UMD_WIDTH
-    categories: tuple[str, ...] = CATEGORIES
+    instances_per_category: int = option(2, metavar="N", help="tool instances per category")
+    frames_per_instance: int = option(3, metavar="M", help="frames rendered per instance")
+    seed: int = option(0, help="seed of the instances and scenes")
+    height: int = option(UMD_HEIGHT, help="frame height, pixels")
+    width: int = option(UMD_WIDTH, help="frame width, pixels")
+    categories: tuple[str, ...] = option(CATEGORIES, metavar="CAT[,CAT]",
+                                         help="categories to render")
 
 
 #: The set :func:`default_image_root` builds: 4 full-size images per category.

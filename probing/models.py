@@ -1,14 +1,17 @@
 """The model registry and offline loading of Qwen3-VL-family checkpoints (Psi0, Qwen3-VL-2B, tiny).
 
 ``--model`` takes a registry name, a local checkpoint folder, or a Hugging Face id (``owner/name``).
-Nothing is downloaded unless ``allow_download=True``; ``trust_remote_code`` is never used; weights
-load from safetensors only, unless ``allow_pickle=True`` is given for a folder that holds only
-pickled weights.
+:func:`resolve_model` finds the local folder once; :func:`load_model` loads what it found. Nothing
+is downloaded unless ``allow_download=True``; ``trust_remote_code`` is never used; weights load
+from safetensors only, unless ``allow_pickle=True`` is given for a folder that holds only pickled
+weights.
 
 Example:
-    >>> from probing.models import load_model
-    >>> loaded = load_model("tiny")  # doctest: +SKIP
-    >>> loaded.num_layers, loaded.hidden_size  # doctest: +SKIP
+    >>> resolved = resolve_model(tiny_model_dir)
+    >>> resolved.name, num_hidden_states(resolved.path)
+    ('tiny', 5)
+    >>> loaded = load_model(resolved, dtype="float32", device="cpu")
+    >>> loaded.num_layers, loaded.hidden_size
     (5, 64)
 """
 
@@ -20,15 +23,15 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from affprobe.checkpoints import resolve_checkpoint
+from affprobe.device import resolve_device
 from affprobe.io import sha256_json
 
 #: Architectures the extraction engine knows (it relies on Qwen3-VL's M-RoPE and DeepStack API).
 SUPPORTED_MODEL_TYPES: tuple[str, ...] = ("qwen3_vl",)
 DTYPES: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
-DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 _PICKLED_SUFFIXES = (".bin", ".pt", ".pth")
 _PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
 _VOLATILE_CONFIG_KEYS = ("transformers_version", "_name_or_path", "_commit_hash")
@@ -107,6 +110,14 @@ class LoadedModel:
         return int(self.model.config.text_config.hidden_size)
 
 
+class ResolvedModel(NamedTuple):
+    """A ``--model`` value resolved to a local checkpoint folder (:func:`resolve_model`)."""
+
+    name: str
+    path: Path
+    spec: ModelSpec | None
+
+
 def _looks_like_hub_id(text: str) -> bool:
     parts = text.split("/")
     return len(parts) == 2 and all(parts) and not text.startswith((".", "~"))
@@ -116,7 +127,7 @@ def resolve_model(
     name_or_path: str | os.PathLike[str],
     checkpoint: str | os.PathLike[str] | None = None,
     allow_download: bool = False,
-) -> tuple[str, Path, ModelSpec | None]:
+) -> ResolvedModel:
     """Return ``(name, local folder, registry spec or None)`` for a ``--model`` value.
 
     Raises:
@@ -130,29 +141,43 @@ def resolve_model(
             root = Path(checkpoint).expanduser()
             if spec.subfolder and (root / spec.subfolder).is_dir():
                 root = root / spec.subfolder
-            return spec.name, resolve_checkpoint(root, what=f"model {spec.name!r}"), spec
+            path = resolve_checkpoint(root, what=f"model {spec.name!r}")
+            return ResolvedModel(spec.name, path, spec)
         if spec.source == "builtin":
             from probing.tiny_model import ensure_tiny_model
 
-            return spec.name, ensure_tiny_model(spec.name), spec
+            return ResolvedModel(spec.name, ensure_tiny_model(spec.name), spec)
         path = resolve_checkpoint(
             spec.source,
             subfolder=spec.subfolder,
             allow_download=allow_download,
             what=f"model {spec.name!r}",
         )
-        return spec.name, path, spec
+        return ResolvedModel(spec.name, path, spec)
     if checkpoint is not None:
-        return text, resolve_checkpoint(checkpoint, what=f"model {text!r}"), None
+        return ResolvedModel(text, resolve_checkpoint(checkpoint, what=f"model {text!r}"), None)
     local = Path(text).expanduser()
     if local.is_dir():
-        return local.resolve().name, local.resolve(), None
+        return ResolvedModel(local.resolve().name, local.resolve(), None)
     if _looks_like_hub_id(text) or os.sep in text or text.startswith((".", "~")):
-        return text, resolve_checkpoint(text, allow_download=allow_download), None
+        return ResolvedModel(text, resolve_checkpoint(text, allow_download=allow_download), None)
     raise ValueError(
         f"unknown model {text!r}: not a registry name, a local folder, or a Hugging Face id "
         f"(owner/name); registry names: {', '.join(REGISTRY)}"
     )
+
+
+def num_hidden_states(path: str | os.PathLike[str]) -> int:
+    """The number of ``hidden_states`` entries (decoder layers + 1) of a checkpoint folder, from
+    its ``config.json`` alone (no weights are read)."""
+    file = Path(path) / "config.json"
+    if not file.exists():
+        raise FileNotFoundError(f"{path}: no config.json; not a Hugging Face checkpoint folder")
+    config = json.loads(file.read_text(encoding="utf-8"))
+    layers = config.get("text_config", config).get("num_hidden_layers")
+    if not isinstance(layers, int):
+        raise ValueError(f"{file}: no text_config.num_hidden_layers")
+    return layers + 1
 
 
 def config_hash(path: str | os.PathLike[str]) -> str:
@@ -221,21 +246,6 @@ def resolve_dtype(dtype: str, device: Any, config: Any) -> Any:
     return stored if stored in (torch.float16, torch.bfloat16, torch.float32) else torch.float32
 
 
-def resolve_device(device: str, local_rank: int = 0) -> Any:
-    """``auto``: CUDA when available (``cuda:LOCAL_RANK`` under torchrun), else CPU."""
-    import torch
-
-    if device not in DEVICES and not device.startswith("cuda:"):
-        raise ValueError(f"unknown device {device!r}; expected one of {', '.join(DEVICES)}")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ValueError("device 'cuda' requested but torch sees no CUDA device")
-        return torch.device(device if ":" in device else f"cuda:{local_rank}")
-    return torch.device("cpu")
-
-
 def _processor_path(path: Path, spec: ModelSpec | None, allow_download: bool) -> Path:
     if any((path / name).exists() for name in _PROCESSOR_FILES):
         return path
@@ -252,7 +262,7 @@ def _processor_path(path: Path, spec: ModelSpec | None, allow_download: bool) ->
 
 
 def load_model(
-    name_or_path: str | os.PathLike[str],
+    model: ResolvedModel | str | os.PathLike[str],
     checkpoint: str | os.PathLike[str] | None = None,
     dtype: str = "auto",
     device: str = "auto",
@@ -263,23 +273,23 @@ def load_model(
     """Load a Qwen3-VL-family checkpoint and its processor, offline unless ``allow_download``.
 
     Args:
-        name_or_path: a registry name (:data:`REGISTRY`), a local folder, or a Hugging Face id.
-        checkpoint: a local folder read instead of the registry's location.
+        model: what :func:`resolve_model` returned, or a ``--model`` value to resolve (a
+            registry name from :data:`REGISTRY`, a local folder, or a Hugging Face id).
+        checkpoint: a local folder read instead of the registry's location (with a name only).
         dtype: ``auto`` (float32 on CPU, the checkpoint's dtype on CUDA), or a torch dtype name.
-        device: ``auto``, ``cpu``, ``cuda`` (or ``cuda:N``).
-        allow_download: fetch a missing checkpoint from the Hugging Face hub.
+        device: ``auto``, ``cpu``, ``cuda`` (or ``cuda:N``); see ``affprobe.device``.
+        allow_download: fetch a missing checkpoint (or processor) from the Hugging Face hub.
         allow_pickle: accept a folder that holds only pickled (``.bin``) weights.
         local_rank: the CUDA device index used with ``device="auto"|"cuda"`` (torchrun).
-
-    Example:
-        >>> loaded = load_model("tiny", dtype="float32", device="cpu")  # doctest: +SKIP
     """
     from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor
 
     if dtype not in DTYPES:
         raise ValueError(f"unknown dtype {dtype!r}; expected one of {', '.join(DTYPES)}")
     torch_device = resolve_device(device, local_rank)
-    name, path, spec = resolve_model(name_or_path, checkpoint, allow_download)
+    if not isinstance(model, ResolvedModel):
+        model = resolve_model(model, checkpoint, allow_download)
+    name, path, spec = model
     if not (path / "config.json").exists():
         raise FileNotFoundError(f"{path}: no config.json; not a Hugging Face checkpoint folder")
     config = AutoConfig.from_pretrained(path, trust_remote_code=False)
@@ -291,16 +301,15 @@ def load_model(
     files = weight_files(path, allow_pickle)
     torch_dtype = resolve_dtype(dtype, torch_device, config)
     processor_path = _processor_path(path, spec, allow_download)
-    model = AutoModelForImageTextToText.from_pretrained(
+    network = AutoModelForImageTextToText.from_pretrained(
         path,
         dtype=torch_dtype,
         use_safetensors=files[0].suffix == ".safetensors",
         trust_remote_code=False,
     )
-    model = model.to(torch_device).eval()
     processor = AutoProcessor.from_pretrained(processor_path, trust_remote_code=False)
     return LoadedModel(
-        model=model,
+        model=network.to(torch_device).eval(),
         processor=processor,
         name=name,
         path=path,

@@ -1,24 +1,34 @@
-"""Layer-wise plots of a sweep (Fig. 5), drawn with matplotlib's Agg canvas (no display needed).
+"""Layer-wise plots of a sweep (Fig. 5), drawn on matplotlib's Agg canvas (no display needed).
 
-* ``plot_accuracy_by_layer``: Fig. 5 left, probe accuracy against layer for every condition
+* :func:`plot_accuracy_by_layer`: Fig. 5 left, probe accuracy against layer for every condition
   (mean over seeds, +-1 std band), one panel per model, with the uniform and majority chance
   levels.
-* ``plot_delta_by_layer``: Fig. 5 right, Delta(l) = full - instruction_only for every model with
-  its paired-bootstrap 95% interval band.
+* :func:`plot_delta_by_layer`: Fig. 5 right, Delta(l) = full - instruction_only for every model
+  with its paired-bootstrap 95% interval band.
 
-Both take the tables ``probing.sweep`` writes (``summary.csv``, ``delta.csv``) and write a PNG
-atomically.
+Both take a :class:`~probing.results.SweepResult` (or its ``summary`` / ``delta`` table), draw into
+``ax`` when given (else a new figure) and return the matplotlib ``Figure``; ``path=`` also writes
+it as a PNG (atomically).
+
+Example:
+    >>> fig = plot_accuracy_by_layer(sweep_result)
+    >>> [ax.get_title() for ax in fig.axes]
+    ['planted (linear probe)']
+    >>> from affprobe.figures import new_figure
+    >>> fig, (ax,) = new_figure()
+    >>> plot_delta_by_layer(sweep_result, ax=ax) is fig
+    True
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
-from affprobe.io import atomic_path
+from affprobe.figures import figure_and_axes, save_figure
 
 CONDITION_STYLE: dict[str, tuple[str, str]] = {
     "full": ("full (image + instruction)", "#1f77b4"),
@@ -27,26 +37,28 @@ CONDITION_STYLE: dict[str, tuple[str, str]] = {
     "mismatched": ("mismatched", "#9467bd"),
 }
 MODEL_COLORS: tuple[str, ...] = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2")
+Source = Any  # a SweepResult, or its summary or delta table
 
 
-def _figure(n_panels: int, width: float = 5.0, height: float = 3.6):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def _table(data: Source, name: str) -> pd.DataFrame:
+    return data if isinstance(data, pd.DataFrame) else getattr(data, name)
 
-    fig = Figure(figsize=(width * n_panels, height), layout="constrained")
-    FigureCanvasAgg(fig)
+
+def _axes(ax: Any, n_panels: int, width: float) -> tuple[Any, list[Any]]:
     from matplotlib.ticker import MaxNLocator
 
-    axes = list(fig.subplots(1, n_panels, squeeze=False)[0])
-    for ax in axes:
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fig, axes = figure_and_axes(ax, ncols=n_panels, width=width)
+    if len(axes) != n_panels:
+        raise ValueError(f"the plot has {n_panels} panel(s); got {len(axes)} axes")
+    for a in axes:
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
     return fig, axes
 
 
-def _save(fig, path: str | os.PathLike[str]) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    return Path(path)
+def _finish(fig: Any, path: str | os.PathLike[str] | None) -> Any:
+    if path is not None:
+        save_figure(fig, path)
+    return fig
 
 
 def _ordered(values: Sequence[str], order: Sequence[str]) -> list[str]:
@@ -54,17 +66,23 @@ def _ordered(values: Sequence[str], order: Sequence[str]) -> list[str]:
 
 
 def plot_accuracy_by_layer(
-    summary: pd.DataFrame,
-    path: str | os.PathLike[str],
+    data: Source,
     probe: str = "linear",
     models: Sequence[str] | None = None,
-) -> Path:
-    """Accuracy (%) against layer per condition, one panel per model (Fig. 5 left)."""
+    *,
+    ax: Any = None,
+    path: str | os.PathLike[str] | None = None,
+) -> Any:
+    """Accuracy (%) against layer per condition, one panel per model (Fig. 5 left).
+
+    ``ax``: one axes per model (a single axes for one model); default: a new figure.
+    """
+    summary = _table(data, "summary")
     rows = summary[(summary["probe"] == probe)]
     if rows.empty:
         raise ValueError(f"no {probe!r} probe results to plot")
     models = list(models or dict.fromkeys(rows["model"]))
-    fig, axes = _figure(len(models))
+    fig, axes = _axes(ax, len(models), 5.0)
     for ax, model in zip(axes, models, strict=True):
         mine = rows[rows["model"] == model]
         acc = mine[mine["metric"] == "accuracy"]
@@ -87,21 +105,24 @@ def plot_accuracy_by_layer(
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_delta_by_layer(
-    delta: pd.DataFrame,
-    path: str | os.PathLike[str],
+    data: Source,
     probe: str = "linear",
     models: Sequence[str] | None = None,
-) -> Path:
+    *,
+    ax: Any = None,
+    path: str | os.PathLike[str] | None = None,
+) -> Any:
     """Delta(l) (points) per model with its 95% interval band (Fig. 5 right)."""
+    delta = _table(data, "delta")
     rows = delta[delta["probe"] == probe]
     if rows.empty:
         raise ValueError(f"no {probe!r} Delta to plot (needs full and instruction_only)")
     models = list(models or dict.fromkeys(rows["model"]))
-    fig, (ax,) = _figure(1, width=5.5)
+    fig, (ax,) = _axes(ax, 1, 5.5)
     for i, model in enumerate(models):
         part = rows[rows["model"] == model].sort_values("layer")
         color = MODEL_COLORS[i % len(MODEL_COLORS)]
@@ -123,4 +144,4 @@ def plot_delta_by_layer(
     ax.set_ylabel("Δ (accuracy points)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return _finish(fig, path)

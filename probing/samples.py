@@ -8,13 +8,23 @@ one model input; inputs shared by several samples (``image_only``: one per image
 Messages follow Psi0: no system message, the user turn holds the image then the instruction
 (lower-cased), and the prompt ends with the generation prompt.
 
+``build_protocol`` assembles the whole protocol of one extraction: the instructions, the images
+picked per category, the samples pairing them, and the conditions.
+
 Example:
     >>> messages("image_only")
     [{'role': 'user', 'content': [{'type': 'image'}]}]
+    >>> from prompts import load_instructions
+    >>> images = {c: [f"/img/{c}_{k}.png" for k in range(4)] for c in ("bowl", "knife", "mug")}
+    >>> few = [i for i in load_instructions() if i.object in images]
+    >>> protocol = build_protocol(few, images, ["image_only", "full"])
+    >>> len(few), len(protocol.samples), protocol.conditions, len(protocol.image_paths)
+    (60, 240, ['full', 'image_only'], 12)
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +34,11 @@ import numpy as np
 import pandas as pd
 
 from affprobe.taxonomy import AFFORDANCES, CATEGORY_AFFORDANCES
-from probing.store import CONDITIONS, OPTIONAL_CONDITIONS, check_condition
 
+#: The paper's input conditions (Sec. 3.2), extracted by default.
+CONDITIONS: tuple[str, ...] = ("full", "instruction_only", "image_only")
+#: Conditions extracted on request: ``mismatched`` shows an image of another category.
+OPTIONAL_CONDITIONS: tuple[str, ...] = ("mismatched",)
 #: Placeholder standing for the instruction in the rendered templates of the manifest.
 INSTRUCTION_PLACEHOLDER = "{instruction}"
 
@@ -49,6 +62,14 @@ class InputKey(NamedTuple):
 
     image: str
     instruction: str
+
+
+def check_condition(name: str) -> str:
+    """Return ``name`` if it is a known condition, else raise naming the valid ones."""
+    if name not in CONDITIONS + OPTIONAL_CONDITIONS:
+        valid = ", ".join(CONDITIONS + OPTIONAL_CONDITIONS)
+        raise ValueError(f"unknown condition {name!r}; expected one of {valid}")
+    return name
 
 
 def condition_has_image(condition: str) -> bool:
@@ -194,3 +215,73 @@ def index_frame(samples: Sequence[Sample]) -> pd.DataFrame:
         for s in samples
     ]
     return pd.DataFrame(rows)
+
+
+@dataclass
+class SampleProtocol:
+    """The sample protocol of one extraction: instructions x images, under ``conditions``.
+
+    Attributes:
+        instructions: the instructions, in order.
+        samples: every instruction with every image of its category (:func:`build_samples`).
+        conditions: validated, in canonical order (:func:`ordered_conditions`).
+    """
+
+    instructions: list[Any]
+    samples: list[Sample]
+    conditions: list[str]
+
+    @property
+    def image_paths(self) -> list[Path]:
+        """The distinct images, category by category (the order ``image_set_hash`` uses)."""
+        by_category = sorted(self.samples, key=lambda s: s.instruction.object)
+        return list(dict.fromkeys(s.image for s in by_category))
+
+    @property
+    def by_id(self) -> dict[str, Any]:
+        """Instruction id -> instruction."""
+        return {str(ins.id): ins for ins in self.instructions}
+
+    def inputs(self, conditions: Sequence[str] | None = None) -> list[InputKey]:
+        """The distinct model inputs of ``conditions`` (default: all of the protocol's)."""
+        return unique_inputs(self.samples, self.conditions if conditions is None else conditions)
+
+
+def default_instructions() -> list[Any]:
+    """The packaged 340-instruction prompt set."""
+    from prompts import load_instructions
+
+    return load_instructions()
+
+
+def pick_image_set(
+    images: str | os.PathLike[str] | Mapping[str, Sequence[Any]] | None, per_category: int = 4
+) -> dict[str, list[Path]]:
+    """``{category: [paths]}``: a ready mapping as given, ``per_category`` images of every
+    category picked from a UMD-layout folder, or from the embedded synthetic set for None."""
+    from affprobe.umd import pick_images
+
+    if isinstance(images, Mapping):
+        return {c: [Path(p) for p in paths] for c, paths in images.items()}
+    if images is None:
+        from affprobe.synth import default_image_root
+
+        return pick_images(default_image_root(), per_category=per_category, seed=0)
+    root = Path(images).expanduser()
+    if not root.is_dir():
+        raise FileNotFoundError(f"image folder {root} not found")
+    return pick_images(root, per_category=per_category, seed=0)
+
+
+def build_protocol(
+    instructions: Sequence[Any] | None,
+    images: Mapping[str, Sequence[str | Path]],
+    conditions: Sequence[str],
+) -> SampleProtocol:
+    """The protocol of ``instructions`` (None: the packaged set) x ``images``, under
+    ``conditions``."""
+    ordered = ordered_conditions(conditions)
+    if not ordered:
+        raise ValueError("no conditions given")
+    chosen = list(default_instructions() if instructions is None else instructions)
+    return SampleProtocol(chosen, build_samples(chosen, images), ordered)

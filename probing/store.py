@@ -1,20 +1,20 @@
 """The activation store: what ``probe extract`` writes and ``probe sweep`` reads.
 
-Layout of a store folder ``OUT``::
-
-    OUT/manifest.json            model, hashes, versions, conditions, layer convention, ...
-    OUT/index.csv                one row per sample (columns: INDEX_COLUMNS)
-    OUT/<condition>.safetensors  one tensor "states" of shape [N, L+1, d], rows in index order
-
-Anyone can read it without this package::
-
-    import json, pandas as pd
-    from safetensors.numpy import load_file
-    index = pd.read_csv("OUT/index.csv")
-    states = load_file("OUT/full.safetensors")["states"]   # [N, L+1, d]
+A store folder holds ``manifest.json`` (model, hashes, versions, conditions, layer convention),
+``index.csv`` (one row per sample, columns :data:`INDEX_COLUMNS`) and one
+``<condition>.safetensors`` per condition: a tensor ``states`` of shape ``[N, L+1, d]``, rows in
+index order. ``docs/store-format.md`` describes every field and how to read a store without this
+package.
 
 ``probe extract`` writes stores without holding a condition's tensor in memory: chunk files are
-memory-mapped (``memmap_states``) and streamed into the final files (``write_states``).
+memory-mapped (:func:`memmap_states`) and streamed into the final files (:func:`write_states`).
+
+Example:
+    >>> store = open_store(tiny_store.path)
+    >>> store.model, store.conditions
+    ('tiny', ['full', 'instruction_only', 'image_only'])
+    >>> store.states("full").shape == (len(store.index), store.manifest["num_layers"], 64)
+    True
 """
 
 from __future__ import annotations
@@ -31,9 +31,8 @@ import numpy as np
 import pandas as pd
 
 from affprobe.io import atomic_path, write_json
+from probing.samples import check_condition
 
-CONDITIONS: tuple[str, ...] = ("full", "instruction_only", "image_only")
-OPTIONAL_CONDITIONS: tuple[str, ...] = ("mismatched",)
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
     "instruction_id",
@@ -46,17 +45,9 @@ INDEX_COLUMNS: tuple[str, ...] = (
 )
 #: Index columns written by ``probe extract`` beyond the required ones.
 OPTIONAL_INDEX_COLUMNS: tuple[str, ...] = ("mismatched_image_path",)
-#: Manifest keys that must agree between stores mixed in one sweep.
-COMPATIBILITY_KEYS: tuple[str, ...] = ("prompt_set_hash", "image_set_hash")
+#: Manifest keys naming the sample set: stores swept (or reported) together must agree on them.
+SAMPLE_SET_KEYS: tuple[str, ...] = ("prompt_set_hash", "image_set_hash")
 STATES_KEY = "states"
-
-
-def check_condition(name: str) -> str:
-    """Return ``name`` if it is a known condition, else raise naming the valid ones."""
-    if name not in CONDITIONS + OPTIONAL_CONDITIONS:
-        valid = ", ".join(CONDITIONS + OPTIONAL_CONDITIONS)
-        raise ValueError(f"unknown condition {name!r}; expected one of {valid}")
-    return name
 
 
 @dataclass

@@ -6,9 +6,15 @@ processor, chat template), loaded back through ``AutoProcessor`` and
 BPE trained with ``tokenizers`` on the prompt set, with Qwen's special tokens and a chat template
 that renders messages the way Qwen3-VL's does. The same spec and seed give the same bytes.
 
+``ensure_tiny_model("tiny")`` builds the registry's ``tiny`` model once, into
+``cache_dir()/models/tiny``, and returns that folder afterwards.
+
 Example:
-    >>> from probing.tiny_model import ensure_tiny_model
-    >>> path = ensure_tiny_model("tiny")  # doctest: +SKIP (built once: cache_dir()/models/tiny)
+    >>> path = ensure_tiny_model("tiny", root=tiny_model_dir.parent)     # already built: found
+    >>> path == tiny_model_dir, sorted(p.name for p in path.glob("*.safetensors"))
+    (True, ['model.safetensors'])
+    >>> json.loads((path / RECIPE_FILE).read_text())["spec"]["hidden_size"]
+    64
 """
 
 from __future__ import annotations

@@ -7,8 +7,13 @@ paper warns about): 1 of each category's images is held out instead, so every te
 string also occurs in training, paired with another image; text-only accuracy is inflated.
 
 Example:
-    >>> train, test = split_samples(index, seed=0)            # doctest: +SKIP
-    >>> int(train.sum()), int(test.sum())                     # doctest: +SKIP
+    >>> from prompts import load_instructions
+    >>> index = pd.DataFrame([
+    ...     dict(instruction_id=i.id, object=i.object, affordance=i.affordance,
+    ...          phrasing=i.phrasing, image_path=f"{i.object}_{k}.png")
+    ...     for i in load_instructions() for k in range(4)])
+    >>> train, test = split_samples(index, seed=0)
+    >>> int(train.sum()), int(test.sum())
     (952, 408)
 """
 

@@ -1,1 +1,59 @@
-"""Segmentation half: DINOv2 decoder for affordance maps and surface normals, grasp packets."""
+"""Segmentation half: where to act on an object, and from which direction.
+
+A decoder over frozen DINOv2 predicts 7 affordance maps and a surface-normal field; a grasp
+packet turns them into a point and a normal per task. The main verbs are importable from the
+package itself (loaded on first use, so ``import segmentation`` stays light)::
+
+    import segmentation as seg
+
+    run_dir = seg.train(seg.TrainConfig(data="data/umd", out="runs/seed42"))
+    result = seg.evaluate_checkpoint(run_dir, "data/umd")
+    packets = seg.predict_file(run_dir, "mug.jpg", depth="mug_depth.png").packets
+    seg.write_report({"ours": [result]}, "reports/seg")
+
+Example:
+    >>> import segmentation
+    >>> model, config = segmentation.load_run(seg_run)
+    >>> segmentation.grasp_packet
+    <function grasp_packet at ...>
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: Public name -> the module that defines it.
+_EXPORTS: dict[str, str] = {
+    **dict.fromkeys(
+        ("TrainConfig", "DataConfig", "ModelConfig", "AugmentConfig", "EvalConfig",
+         "PredictConfig", "ReportConfig", "NormalsConfig", "AuditConfig"),
+        "segmentation.config",
+    ),
+    "train": "segmentation.trainer",
+    "load_run": "segmentation.checkpoint",
+    "UMDSegmentationDataset": "segmentation.data",
+    "build_model": "segmentation.model",
+    "normals_from_depth": "segmentation.normals",
+    **dict.fromkeys(("evaluate_checkpoint", "evaluate_folders", "EvalResult"),
+                    "segmentation.evaluate"),
+    **dict.fromkeys(("grasp_packet", "grasp_packets", "GraspPacket"), "segmentation.grasp"),
+    **dict.fromkeys(("predict_file", "predict_maps", "render_overlay"), "segmentation.predict"),
+    **dict.fromkeys(("write_report", "load_groups"), "segmentation.report"),
+    **dict.fromkeys(("plot_curves", "plot_per_class", "plot_examples"), "segmentation.plots"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'segmentation' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -13,34 +13,24 @@ where all four source pixels are valid (no averaging with holes); normals are re
 Outside the source frame: black image, background label, no depth, no normal.
 
 Example:
-    >>> M = similarity(angle_deg=10, scale=1.1, flip=True, center=(63.5, 63.5))
-    >>> out = warp(sample, M, (128, 128))  # doctest: +SKIP
+    >>> normals = torch.zeros(3, 4, 4); normals[0] = 1.0          # every normal points along +x
+    >>> sample = {"image": torch.rand(3, 4, 4), "normals": normals}
+    >>> flipped = warp(sample, similarity(flip=True, center=(1.5, 1.5)), (4, 4))
+    >>> flipped["normals"][:, 0, 0].tolist()                      # a mirror negates n_x
+    [-1.0, 0.0, 0.0]
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from segmentation.config import AugmentConfig
+
 _VALID_EPS = 1e-4
-
-
-@dataclass
-class AugmentConfig:
-    """Ranges of the random augmentation (training only)."""
-
-    rotate_deg: float = 15.0
-    flip_prob: float = 0.5
-    scale_min: float = 0.85
-    scale_max: float = 1.2
-    translate_frac: float = 0.1
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
 
 
 def similarity(

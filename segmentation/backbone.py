@@ -8,7 +8,8 @@ tests and demos). Anything else is a local folder or a Hugging Face id, resolved
 
 Example:
     >>> backbone = load_backbone("tiny")
-    >>> taps = backbone(torch.rand(1, 3, 56, 56))  # 4 maps [1, 32, 4, 4]
+    >>> [tuple(tap.shape) for tap in backbone(torch.rand(1, 3, 56, 70))]
+    [(1, 32, 4, 5), (1, 32, 4, 5), (1, 32, 4, 5), (1, 32, 4, 5)]
 """
 
 from __future__ import annotations
@@ -25,25 +26,18 @@ from torch import nn
 
 from affprobe.checkpoints import resolve_checkpoint
 from affprobe.io import cache_dir
+from segmentation.config import BACKBONE_BLOCKS, BACKBONE_PATCH_SIZE, BACKBONES, DEFAULT_TAPS
 
-#: Registry names and the Hugging Face ids they stand for (``tiny`` is built locally).
-BACKBONES: dict[str, str | None] = {
-    "dinov2-base": "facebook/dinov2-with-registers-base",
-    "dinov2-small": "facebook/dinov2-with-registers-small",
-    "tiny": None,
-}
-#: 0-based blocks tapped by default; ``hidden_states[k + 1]`` is block k's output.
-DEFAULT_TAPS: tuple[int, ...] = (2, 5, 8, 11)
 #: ImageNet statistics, as in the DINOv2 image processor.
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 
 _TINY_CONFIG = dict(
     hidden_size=32,
-    num_hidden_layers=12,
+    num_hidden_layers=BACKBONE_BLOCKS,
     num_attention_heads=2,
     mlp_ratio=2,
-    patch_size=14,
+    patch_size=BACKBONE_PATCH_SIZE,
     image_size=112,
     num_register_tokens=4,
 )
@@ -187,6 +181,7 @@ def random_backbone(
     }
     if name not in shapes:
         raise ValueError(f"unknown backbone shape {name!r}; expected one of {', '.join(shapes)}")
-    config = dict(num_hidden_layers=12, patch_size=14, image_size=518, num_register_tokens=4)
+    config = dict(num_hidden_layers=BACKBONE_BLOCKS, patch_size=BACKBONE_PATCH_SIZE,
+                  image_size=518, num_register_tokens=4)
     config.update(shapes[name])
     return FrozenDinov2(Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**config)), taps)

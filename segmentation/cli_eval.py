@@ -4,7 +4,8 @@ Examples::
 
     segment eval --pred preds/ --gt gt/ --out eval/
     segment eval --checkpoint runs/seed42 --data /data/umd --split test
-    segment predict --checkpoint runs/seed42 mug.jpg --depth mug_depth.png --task grasp --out out/
+    segment predict --checkpoint runs/seed42 mug.jpg --depth mug_depth.png --task grasp,cut \\
+        --out out/
     segment report --run ours=runs/s41/eval-test,runs/s42/eval-test --run dlv3=runs/dl/eval-test \\
         --out reports/seg
 """
@@ -14,6 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+
+from affprobe.config import add_config_arguments, config_from_arguments
+from segmentation.config import EvalConfig, PredictConfig, ReportConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,23 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ck = ev.add_argument_group("checkpoint")
     ck.add_argument("--checkpoint", help="training run folder (segment train --out)")
     ck.add_argument("--data", help="UMD-layout folder (real or synthetic)")
-    ck.add_argument("--split", default="test", help="split to evaluate (default: test)")
-    ck.add_argument("--weights", choices=("best", "last"), default="best")
-    ck.add_argument("--batch-size", type=int, default=4)
-    ck.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
-    ck.add_argument("--examples", type=int, default=6, help="frames saved for the Fig. 4 grid")
-    ck.add_argument(
-        "--normal-region",
-        choices=("object", "valid"),
-        default="object",
-        help="pixels scored for normals: object (annotated, label > 0) or every valid pixel",
-    )
     ev.add_argument("--out", help="output folder (default for checkpoints: RUN/eval-SPLIT)")
-    ev.add_argument("--beta2", type=float, default=0.3, help="beta^2 of F^w_beta (default 0.3)")
-    ev.add_argument("--tau", type=float, default=0.5, help="Eq. (3) threshold (default 0.5)")
-    ev.add_argument("--limit", type=int, help="evaluate only the first N images")
-    ev.add_argument("--no-progress", action="store_true")
-    ev.set_defaults(func=run_eval)
+    ev.set_defaults(func=run_eval, spec=add_config_arguments(ev, EvalConfig))
 
     pr = subparsers.add_parser(
         "predict",
@@ -58,20 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pr.add_argument("image", help="RGB image file")
     pr.add_argument("--checkpoint", required=True, help="training run folder")
     pr.add_argument("--depth", help="depth: uint16 PNG in millimetres, or .npy in metres")
-    pr.add_argument(
-        "--intrinsics",
-        help="fx,fy,cx,cy of the image (default: Kinect v1, scaled to the image size)",
-    )
-    pr.add_argument(
-        "--task",
-        action="append",
-        help="affordance to pack (repeatable or comma-separated; default: every class found)",
-    )
-    pr.add_argument("--tau", type=float, default=0.5)
     pr.add_argument("--out", help="folder for the overlay, label map and JSON")
-    pr.add_argument("--device", default="cpu")
-    pr.add_argument("--weights", choices=("best", "last"), default="best")
-    pr.set_defaults(func=run_predict)
+    pr.set_defaults(func=run_predict, spec=add_config_arguments(pr, PredictConfig))
 
     rp = subparsers.add_parser(
         "report",
@@ -88,23 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--examples-from", help="evaluation folder whose examples/ feed Fig. 4")
-    rp.add_argument("--max-examples", type=int, default=6)
-    rp.set_defaults(func=run_report)
-
-
-def _eval_config(args: argparse.Namespace):
-    from segmentation.evaluate import EvalConfig
-
-    return EvalConfig(
-        beta2=args.beta2,
-        tau=args.tau,
-        normal_region=args.normal_region,
-        batch_size=args.batch_size,
-        device=args.device,
-        examples=args.examples,
-        limit=args.limit,
-        progress=not args.no_progress,
-    )
+    rp.set_defaults(func=run_report, spec=add_config_arguments(rp, ReportConfig))
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -118,13 +79,11 @@ def run_eval(args: argparse.Namespace) -> int:
         raise ValueError("--pred and --gt go together")
     if checkpoint and (args.checkpoint is None or args.data is None):
         raise ValueError("--checkpoint and --data go together")
-    config = _eval_config(args)
+    config = config_from_arguments(args.spec, args)
     if folders:
         result = evaluate_folders(args.pred, args.gt, args.out, config)
     else:
-        result = evaluate_checkpoint(
-            args.checkpoint, args.data, args.split, args.out, config, args.weights
-        )
+        result = evaluate_checkpoint(args.checkpoint, args.data, args.out, config)
     print(per_class_markdown(result.per_class, result.summary), end="")
     normals = result.summary.get("normals")
     if normals:
@@ -139,34 +98,11 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _tasks(values: list[str] | None) -> list[str] | None:
-    if not values:
-        return None
-    from affprobe.taxonomy import affordance_id
-
-    tasks = [t.strip() for v in values for t in v.split(",") if t.strip()]
-    for task in tasks:
-        affordance_id(task)
-    return tasks
-
-
 def run_predict(args: argparse.Namespace) -> int:
-    from segmentation.normals import parse_intrinsics
     from segmentation.predict import predict_file
 
-    intrinsics = parse_intrinsics(args.intrinsics) if args.intrinsics else None
-    result = predict_file(
-        args.checkpoint,
-        args.image,
-        depth=args.depth,
-        intrinsics=intrinsics,
-        tasks=_tasks(args.task),
-        tau=args.tau,
-        out_dir=args.out,
-        device=args.device,
-        weights=args.weights,
-    )
-
+    result = predict_file(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
+                          config=config_from_arguments(args.spec, args))
     json.dump(result.as_dict(), sys.stdout, indent=2)
     print()
     return 0
@@ -182,15 +118,14 @@ def parse_run(text: str) -> tuple[str, list[str]]:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from segmentation.seg_report import write_report
+    from segmentation.report import write_report
 
     runs: dict[str, list[str]] = {}
     for text in args.run:
         label, folders = parse_run(text)
         runs.setdefault(label, []).extend(folders)
-    written = write_report(
-        runs, args.out, examples_from=args.examples_from, max_examples=args.max_examples
-    )
+    written = write_report(runs, args.out, examples_from=args.examples_from,
+                           config=config_from_arguments(args.spec, args))
     for name in sorted(written):
         print(written[name])
     return 0

@@ -19,8 +19,7 @@ from typing import TypeVar
 import numpy as np
 
 from affprobe.taxonomy import NUM_AFFORDANCES
-
-DEFAULT_TAU = 0.5
+from segmentation.config import DEFAULT_TAU
 
 ArrayLike = TypeVar("ArrayLike")
 

@@ -21,16 +21,16 @@ H = W = ``size``: the centre ``crop`` x ``crop`` window of the frame (448 of 640
 resized to ``size`` when the two differ; training items add the random joint augmentation.
 
 Example:
-    >>> ds = UMDSegmentationDataset("/data/umd", "val", DataConfig())  # doctest: +SKIP
-    >>> ds[0]["target"].shape  # doctest: +SKIP
-    torch.Size([7, 448, 448])
+    >>> ds = UMDSegmentationDataset(synth_root, "val", DataConfig(crop=56, size=56))
+    >>> item = ds[0]
+    >>> item["target"].shape, item["normals"].shape, item["frame"]["instance"]
+    (torch.Size([7, 56, 56]), torch.Size([3, 56, 56]), 'hammer_01')
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -40,30 +40,12 @@ from torch.utils.data import Dataset
 from affprobe.io import atomic_path, cache_dir, sha256_json, write_json
 from affprobe.taxonomy import NUM_AFFORDANCES
 from affprobe.umd import Frame, Intrinsics, UMDDataset
-from segmentation.augment import AugmentConfig, augment, crop_matrix, warp
-from segmentation.normals import DEFAULT_MAX_JUMP, DEFAULT_MEDIAN, normals_from_depth
+from segmentation.augment import augment, crop_matrix, warp
+from segmentation.config import SPLITS, DataConfig
+from segmentation.normals import normals_from_depth
 from segmentation.targets import multilabel_target
 
-SPLITS = ("train", "val", "trainval", "test")
 _NORMALS_CACHE_VERSION = 1
-
-
-@dataclass
-class DataConfig:
-    """How frames become training items (part of ``TrainConfig``)."""
-
-    crop: int = 448
-    size: int = 448
-    seed: int = 42
-    val_fraction: float = 0.3
-    median: int = DEFAULT_MEDIAN
-    max_jump: float = DEFAULT_MAX_JUMP
-    intrinsics: tuple[float, ...] | None = None
-    normals_source: str = "depth"
-    normals_cache: str = "auto"
-    augment: bool = True
-    augmentation: AugmentConfig = field(default_factory=AugmentConfig)
-    max_frames: int | None = None
 
 
 def split_frames(
@@ -114,6 +96,7 @@ class UMDSegmentationDataset(Dataset):
         frames: list[Frame] | None = None,
     ) -> None:
         self.config = config if config is not None else DataConfig()
+        DataConfig.validate(self.config)
         intrinsics = Intrinsics(*self.config.intrinsics) if self.config.intrinsics else None
         self.umd = UMDDataset(root, intrinsics)
         self.split = split
@@ -124,14 +107,6 @@ class UMDSegmentationDataset(Dataset):
                 frames = [frames[int(i)] for i in picks]
         self.frames = list(frames)
         self.augment = (split == "train" and self.config.augment) if augment is None else augment
-        if self.config.normals_source not in ("depth", "file"):
-            raise ValueError(
-                f"normals_source must be 'depth' or 'file', got {self.config.normals_source!r}"
-            )
-        if self.config.crop <= 0 or self.config.size <= 0:
-            raise ValueError(
-                f"crop and size must be positive, got {self.config.crop} and {self.config.size}"
-            )
         self.epoch = 0
 
     def __len__(self) -> int:

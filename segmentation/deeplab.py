@@ -7,9 +7,10 @@ hold either a whole torchvision DeepLabV3-ResNet50 state dict (e.g. the COCO one
 last layer is replaced for the 7 classes) or a ResNet-50 ImageNet state dict (the backbone only).
 
 Example:
-    >>> model = build_deeplabv3(None)  # doctest: +SKIP
-    >>> model(torch.rand(1, 3, 64, 64))["logits"].shape  # doctest: +SKIP
-    torch.Size([1, 7, 64, 64])
+    >>> model = build_deeplabv3(None).eval()
+    >>> out = model(torch.rand(1, 3, 64, 64))
+    >>> out["logits"].shape, out["normals"]
+    (torch.Size([1, 7, 64, 64]), None)
 """
 
 from __future__ import annotations

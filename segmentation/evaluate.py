@@ -16,9 +16,12 @@ Outputs of an evaluation folder:
 * ``run.json``: the config and library versions.
 
 Example:
-    >>> result = evaluate_folders("preds/", "gt/", out_dir="eval/")  # doctest: +SKIP
-    >>> round(result.summary["jaccard"], 2)  # doctest: +SKIP
-    80.29
+    >>> result = evaluate_checkpoint(seg_run, synth_root, seg_out / "eval", split="val")
+    >>> result.summary["images"], sorted(p.name for p in result.out_dir.iterdir())[:4]
+    (4, ['examples', 'gt', 'normals_per_tool.csv', 'per_class.csv'])
+    >>> again = evaluate_folders(result.out_dir / "pred", result.out_dir / "gt", progress=False)
+    >>> again.summary["jaccard"] == result.summary["jaccard"]
+    True
 """
 
 from __future__ import annotations
@@ -33,51 +36,13 @@ from typing import Any
 
 import numpy as np
 
+from affprobe.device import resolve_device
 from affprobe.io import atomic_path, write_json, write_run_info, write_text
-from segmentation.collapse import DEFAULT_TAU, collapse
+from affprobe.tables import Table
+from segmentation.collapse import collapse
+from segmentation.config import EvalConfig, configure
+from segmentation.palette import colorize_labels, colorize_normals
 from segmentation.scoring import NormalScorer, SegmentationScorer, check_label_map
-
-NORMAL_REGIONS = ("object", "valid")
-
-
-@dataclass
-class EvalConfig:
-    """Settings of an evaluation (written to ``run.json``).
-
-    Attributes:
-        beta2: beta^2 of the weighted F-measure (0.3 as in the paper's Tab. 2; the official
-            toolkit's own default call is equivalent to 1.0).
-        tau: the Eq. (3) threshold.
-        normal_region: pixels scored for normals: ``object`` (ground-truth label > 0 and a
-            valid target normal) or ``valid`` (every pixel with a valid target normal).
-        batch_size: frames per forward pass (checkpoints).
-        device: torch device for checkpoints.
-        examples: how many frames (one per tool first) to save for the Fig. 4 grid.
-        limit: evaluate only the first ``limit`` frames (quick looks; ``None`` = all).
-        progress: show progress bars.
-    """
-
-    beta2: float = 0.3
-    tau: float = DEFAULT_TAU
-    normal_region: str = "object"
-    batch_size: int = 4
-    device: str = "cpu"
-    examples: int = 6
-    limit: int | None = None
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if self.beta2 <= 0:
-            raise ValueError(f"beta2 must be > 0, got {self.beta2}")
-        if not 0.0 <= self.tau < 1.0:
-            raise ValueError(f"tau must be in [0, 1), got {self.tau}")
-        if self.normal_region not in NORMAL_REGIONS:
-            raise ValueError(
-                f"normal_region must be one of {', '.join(NORMAL_REGIONS)}, "
-                f"got {self.normal_region!r}"
-            )
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
 
 
 @dataclass
@@ -179,19 +144,13 @@ def per_class_markdown(per_class: list[dict[str, Any]], summary: dict[str, Any])
     def num(x: float) -> str:
         return "—" if math.isnan(x) else f"{x:.2f}"
 
-    lines = [
-        f"| Class | Jaccard | F^w_beta (beta^2={summary['beta2']:g}) | TP | FP | FN | F images |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in per_class:
-        lines.append(
-            f"| {r['class']} | {num(r['jaccard'])} | {num(r['fbeta'])} | {r['tp']} | {r['fp']} "
-            f"| {r['fn']} | {r['fbeta_images']} |"
-        )
-    lines.append(
-        f"| **Mean** | **{num(summary['jaccard'])}** | **{num(summary['fbeta'])}** | | | | |"
-    )
-    return "\n".join(lines) + "\n"
+    header = ["Class", "Jaccard", f"F^w_beta (beta^2={summary['beta2']:g})", "TP", "FP", "FN",
+              "F images"]
+    rows = [[r["class"], num(r["jaccard"]), num(r["fbeta"]), r["tp"], r["fp"], r["fn"],
+             r["fbeta_images"]] for r in per_class]
+    rows.append(["**Mean**", f"**{num(summary['jaccard'])}**", f"**{num(summary['fbeta'])}**",
+                 "", "", "", ""])
+    return Table(header, rows, align="lrrrrrr").markdown()
 
 
 def write_outputs(
@@ -240,15 +199,17 @@ def evaluate_folders(
     gt_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str] | None = None,
     config: EvalConfig | None = None,
+    **settings: Any,
 ) -> EvalResult:
     """Score a folder of predicted label PNGs against a folder of ground-truth PNGs.
 
     Every file must pair by name and size; ids must be in 0..7. Writes the outputs to
-    ``out_dir`` when given.
+    ``out_dir`` when given. ``config`` and/or ``settings`` (:class:`EvalConfig` fields, e.g.
+    ``beta2=1.0``) set the protocol.
     """
     from tqdm import tqdm
 
-    config = config or EvalConfig()
+    config = configure(EvalConfig, config, **settings)
     pairs = pair_label_folders(pred_dir, gt_dir)
     if config.limit is not None:
         pairs = pairs[: config.limit]
@@ -270,14 +231,6 @@ def evaluate_folders(
 # --- a checkpoint end to end ----------------------------------------------------------------
 
 
-def _device(name: str):
-    import torch
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def _write_rgb_png(path: Path, rgb: np.ndarray) -> None:
     from PIL import Image
 
@@ -288,8 +241,6 @@ def _write_rgb_png(path: Path, rgb: np.ndarray) -> None:
 def _save_example(
     folder: Path, name: str, image, label: np.ndarray, pred: np.ndarray, normals
 ) -> None:
-    from segmentation.seg_report import colorize_labels, colorize_normals
-
     rgb = (image.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
     _write_rgb_png(folder / f"{name}_rgb.png", rgb)
     _write_rgb_png(folder / f"{name}_gt.png", colorize_labels(label))
@@ -301,16 +252,17 @@ def _save_example(
 def evaluate_checkpoint(
     run_dir: str | os.PathLike[str],
     data_dir: str | os.PathLike[str],
-    split: str = "test",
     out_dir: str | os.PathLike[str] | None = None,
     config: EvalConfig | None = None,
-    which: str = "best",
+    **settings: Any,
 ) -> EvalResult:
     """Run a trained model over a split, export label PNGs, score them and the normals.
 
     Frames go through the run's own data settings (centre crop, size, normal source) without
     augmentation; the exported ground truth is the same crop, so both folders pair by name and
-    size for the official scorer. ``out_dir`` defaults to ``<run_dir>/eval-<split>``.
+    size for the official scorer. ``config`` and/or ``settings`` (:class:`EvalConfig` fields:
+    ``split``, ``weights``, ``device``, ...) choose what is run; ``out_dir`` defaults to
+    ``<run_dir>/eval-<split>``.
     """
     import dataclasses
 
@@ -318,12 +270,13 @@ def evaluate_checkpoint(
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
+    from segmentation.checkpoint import load_run
     from segmentation.data import UMDSegmentationDataset
-    from segmentation.train import load_run
 
-    config = config or EvalConfig()
+    config = configure(EvalConfig, config, **settings)
+    split, which = config.split, config.weights
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval-{split}"
-    device = _device(config.device)
+    device = resolve_device(config.device)
     model, train_config = load_run(run_dir, device, which)
     data_config = dataclasses.replace(train_config, max_frames=None)
     dataset = UMDSegmentationDataset(data_dir, split, data_config, augment=False)

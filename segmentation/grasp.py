@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES, affordance_id
-from segmentation.collapse import DEFAULT_TAU
+from segmentation.config import DEFAULT_TAU
 
 DEFAULT_MAX_RADIUS = 7
 

@@ -5,9 +5,17 @@
 a cosine loss on the annotated region Omega and an edge-aware smoothness prior.
 
 Example:
+    >>> from segmentation.targets import multilabel_target
     >>> loss = AffordanceLoss(class_weights([10, 20, 5, 9, 7, 3, 4], 10_000))
-    >>> parts = loss(model(batch["image"]), batch)  # doctest: +SKIP
-    >>> parts["total"].backward()  # doctest: +SKIP
+    >>> label = torch.randint(0, 8, (2, 16, 16))
+    >>> normals = F.normalize(torch.randn(2, 3, 16, 16), dim=1)
+    >>> batch = {"image": torch.rand(2, 3, 16, 16), "normals": normals,
+    ...          "target": torch.stack([multilabel_target(x) for x in label])}
+    >>> logits = torch.randn(2, 7, 16, 16, requires_grad=True)
+    >>> parts = loss({"logits": logits, "normals": normals}, batch)
+    >>> sorted(parts), abs(float(parts["normal"])) < 1e-6   # the target normals: no normal loss
+    (['dice', 'normal', 'smooth', 'total', 'wbce'], True)
+    >>> parts["total"].backward()
 """
 
 from __future__ import annotations
@@ -19,9 +27,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from affprobe.taxonomy import AFFORDANCES
+from segmentation.config import DEFAULT_WEIGHT_CAP
 from segmentation.targets import annotated_region
-
-DEFAULT_WEIGHT_CAP = 15.0
 
 
 def class_weights(

@@ -21,35 +21,17 @@ Example:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from affprobe.taxonomy import NUM_AFFORDANCES
-from segmentation.backbone import DEFAULT_TAPS, IMAGE_MEAN, IMAGE_STD, FrozenDinov2, load_backbone
+from segmentation.backbone import IMAGE_MEAN, IMAGE_STD, FrozenDinov2, load_backbone
+from segmentation.config import ARCHITECTURES, ModelConfig
 
-ARCHITECTURES = ("dinov2-decoder", "deeplabv3")
+#: The affordance head's initial probability (its bias is the logit of it).
 PRIOR = 0.01
-
-
-@dataclass
-class ModelConfig:
-    """What ``build_model`` needs. ``TrainConfig`` extends it."""
-
-    arch: str = "dinov2-decoder"
-    backbone: str = "dinov2-base"
-    allow_download: bool = False
-    no_normals: bool = False
-    taps: tuple[int, ...] = DEFAULT_TAPS
-    detail_channels: tuple[int, ...] = (32, 64, 96, 128)
-    proj_channels: int = 256
-    fusion_channels: int = 256
-    decoder_channels: tuple[int, ...] = (160, 112, 64, 32)
-    normal_hidden: int = 32
-    #: deeplabv3 only: a local torchvision DeepLabV3-ResNet50 or ResNet-50 weights file.
-    deeplab_weights: str | None = None
 
 
 def double_conv(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:

@@ -9,22 +9,29 @@ and a neighbour is unusable when it has no depth or lies across a depth jump lar
 neighbour on each axis get the 0 vector and ``valid = False``.
 
 Example:
-    >>> normals, valid = normals_from_depth(depth, KINECT_V1, median=5)  # doctest: +SKIP
-    >>> normals.shape, normals.dtype  # doctest: +SKIP
-    ((480, 640, 3), dtype('float32'))
+    >>> depth = np.full((48, 64), 0.8, np.float32)   # a wall 0.8 m in front of the camera
+    >>> normals, valid = normals_from_depth(depth, Intrinsics(52.5, 52.5, 31.5, 23.5))
+    >>> normals.shape, bool(valid.all()), np.allclose(normals, (0.0, 0.0, -1.0))
+    ((48, 64, 3), True, True)
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from affprobe.umd import Intrinsics
-
-DEFAULT_MEDIAN = 5
-DEFAULT_MAX_JUMP = 0.05
+from segmentation.config import (
+    DEFAULT_MAX_JUMP,
+    DEFAULT_MEDIAN,
+    AuditConfig,
+    check_intrinsics,
+    configure,
+)
 
 
 def backproject(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
@@ -191,36 +198,34 @@ def _mean(values: np.ndarray) -> float:
 
 
 def audit_dataset(
-    root: str,
-    *,
-    split: str | None = "train",
-    limit: int | None = 50,
-    median: int = DEFAULT_MEDIAN,
-    annotated_only: bool = True,
-    intrinsics: Intrinsics | None = None,
-    seed: int = 0,
-    progress: bool = True,
+    root: str | os.PathLike[str], config: AuditConfig | None = None, **settings: Any
 ) -> dict[str, object]:
     """Audit normals over (a seeded sample of ``limit``) frames of a UMD-layout folder.
 
-    Figures are pixel-weighted means over the frames; ``annotated_only`` restricts them to the
-    annotated region Omega (the pixels the normal loss uses). Synthetic folders (with exact
-    normals) also get the error against the exact normals.
+    ``config`` and/or ``settings`` are :class:`AuditConfig` fields. Figures are pixel-weighted
+    means over the frames, restricted to the annotated region Omega (the pixels the normal loss
+    uses) unless ``all_pixels``. Synthetic folders (with exact normals) also get the error
+    against the exact normals.
     """
     from tqdm.auto import tqdm
 
     from affprobe.umd import UMDDataset
 
+    config = configure(AuditConfig, config, **settings)
+    split = None if config.split == "all" else config.split
+    annotated_only = not config.all_pixels
+    intrinsics = None if config.intrinsics is None else Intrinsics(*config.intrinsics)
     dataset = UMDDataset(root, intrinsics)
     frames = dataset.frames(split=split)
     if not frames:
         raise ValueError(f"no frames of split {split!r} in {dataset.root}")
-    if limit is not None and len(frames) > limit:
-        picks = np.sort(np.random.default_rng(seed).choice(len(frames), limit, replace=False))
+    if config.limit and len(frames) > config.limit:
+        rng = np.random.default_rng(config.seed)
+        picks = np.sort(rng.choice(len(frames), config.limit, replace=False))
         frames = [frames[i] for i in picks]
     totals: dict[str, float] = {}
     pixels = 0
-    for frame in tqdm(frames, desc="audit normals", disable=not progress):
+    for frame in tqdm(frames, desc="audit normals", disable=not config.progress):
         depth = dataset.read_depth(frame)
         region = dataset.read_label(frame) > 0 if annotated_only else None
         if region is not None and region.shape != depth.shape:
@@ -229,7 +234,8 @@ def audit_dataset(
                 f"{depth.shape}; they must match"
             )
         exact = dataset.read_normals(frame) if frame.normals_path is not None else None
-        stats = audit_frame(depth, dataset.intrinsics, median=median, region=region, exact=exact)
+        stats = audit_frame(depth, dataset.intrinsics, median=config.median, region=region,
+                            exact=exact)
         weight = stats.pop("pixels")
         if weight == 0:
             continue
@@ -241,7 +247,7 @@ def audit_dataset(
         "split": split,
         "frames": len(frames),
         "pixels": pixels,
-        "median": median,
+        "median": config.median,
         "annotated_only": annotated_only,
         **{key: value / max(pixels, 1) for key, value in totals.items()},
     }
@@ -254,8 +260,5 @@ def parse_intrinsics(values: Sequence[float] | str) -> Intrinsics:
             values = [float(v) for v in values.split(",")]
         except ValueError:
             raise ValueError(f"intrinsics must be fx,fy,cx,cy numbers, got {values!r}") from None
-    if len(values) != 4 or not all(np.isfinite(values)) or values[0] <= 0 or values[1] <= 0:
-        raise ValueError(
-            f"intrinsics must be four numbers fx,fy,cx,cy with fx, fy > 0, got {values}"
-        )
+    check_intrinsics(values)
     return Intrinsics(*(float(v) for v in values))

@@ -1,7 +1,12 @@
-"""Fig. 2: validation curves (loss, mean IoU at 0.5, normal angular error) of one or more runs.
+"""Figures of the segmentation half: Fig. 2 curves, the Fig. 3 bar chart, the Fig. 4 grid.
+
+Every function draws into the axes it is given (``ax=`` or ``axes=`` for several panels) or a
+new figure, and returns the matplotlib ``Figure``; ``path=`` also writes it as a PNG.
 
 Example:
-    >>> plot_curves(["runs/s1/metrics.csv", "runs/s2/metrics.csv"], "fig2.png")  # doctest: +SKIP
+    >>> fig = plot_curves([seg_run / "metrics.csv"])
+    >>> [ax.get_title() for ax in fig.axes]
+    ['validation loss', 'mean IoU @ 0.5', 'normal angular error (deg)']
 """
 
 from __future__ import annotations
@@ -11,13 +16,25 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from affprobe.io import atomic_path
+import numpy as np
+
+from affprobe.figures import figure_and_axes, new_figure, save_figure
+from affprobe.taxonomy import AFFORDANCES
+from segmentation.palette import PALETTE
+from segmentation.published import M2F_AFF_MEAN, PUBLISHED_PER_CLASS
 
 PANELS = (
     ("val_loss", "validation loss"),
     ("val_miou", "mean IoU @ 0.5"),
     ("val_normal_deg", "normal angular error (deg)"),
+)
+EXAMPLE_COLUMNS = (
+    ("rgb", "RGB"),
+    ("gt", "Ground truth"),
+    ("pred", "Prediction"),
+    ("normals", "Predicted normals"),
 )
 
 
@@ -33,21 +50,27 @@ def read_metrics(path: str | os.PathLike[str]) -> dict[str, list[float]]:
     return {key: [float(row[key]) for row in rows] for key in rows[0]}
 
 
+def _flat(axes: Any) -> list[Any]:
+    return list(np.asarray(axes, dtype=object).ravel())
+
+
 def plot_curves(
     metrics_files: Sequence[str | os.PathLike[str]],
-    out: str | os.PathLike[str],
     labels: Sequence[str] | None = None,
-) -> Path:
-    """Plot the three validation curves of each run against its epochs into ``out`` (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    *,
+    axes: Sequence[Any] | None = None,
+    path: str | os.PathLike[str] | None = None,
+) -> Any:
+    """Fig. 2: the three validation curves of each run against its epochs (three panels)."""
     labels = list(labels) if labels is not None else [Path(p).parent.name for p in metrics_files]
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.2))
-    for path, label in zip(metrics_files, labels, strict=True):
-        columns = read_metrics(path)
+    if axes is None:
+        fig, axes = new_figure(len(PANELS), width=4.2, height=3.2, layout="tight")
+    else:
+        fig, axes = figure_and_axes(_flat(axes))
+    if len(axes) != len(PANELS):
+        raise ValueError(f"plot_curves draws {len(PANELS)} panels, got {len(axes)} axes")
+    for metrics, label in zip(metrics_files, labels, strict=True):
+        columns = read_metrics(metrics)
         for ax, (key, _) in zip(axes, PANELS, strict=True):
             values = columns.get(key, [])
             if any(not math.isnan(v) for v in values):
@@ -58,8 +81,106 @@ def plot_curves(
         ax.grid(alpha=0.3)
     if len(metrics_files) > 1:
         axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(out)
+    if path is not None:
+        save_figure(fig, path, dpi=110)
+    return fig
+
+
+def plot_per_class(
+    groups: Sequence[Any], *, ax: Any = None, path: str | os.PathLike[str] | None = None
+) -> Any:
+    """Fig. 3: per-class Jaccard bars of each measured model beside published M2F-AFF.
+
+    ``groups`` are :class:`segmentation.report.RunGroup` (``load_groups({label: [eval_dir]})``);
+    several summaries in a group draw their std as error bars.
+    """
+    fig, (ax,) = figure_and_axes(ax, width=9, height=3.6, layout=None)
+    series = []
+    for g in groups:
+        stats = [g.stat("per_class", cls, "jaccard") for cls in AFFORDANCES]
+        series.append((g.label, [m for m, _ in stats], [s for _, s in stats], len(g.summaries)))
+    m2f = PUBLISHED_PER_CLASS["M2F-AFF (published)"]
+    series.append((f"M2F-AFF (published, mean {M2F_AFF_MEAN:.2f})", list(m2f), [0.0] * 7, 1))
+    width = 0.8 / len(series)
+    x = np.arange(len(AFFORDANCES))
+    for i, (label, means, stds, n) in enumerate(series):
+        ax.bar(
+            x + (i - (len(series) - 1) / 2) * width,
+            np.nan_to_num(means),
+            width,
+            yerr=stds if n > 1 else None,
+            capsize=2,
+            label=label,
+            color=None if i < len(series) - 1 else "0.6",
+        )
+    ax.set_xticks(x, AFFORDANCES)
+    ax.set_ylabel("Jaccard x100")
+    ax.set_ylim(0, 100)
+    ax.set_title("Per-class Jaccard (aff-seg-eval protocol)")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(axis="y", alpha=0.3)
+    if path is not None:
+        save_figure(fig, path, bbox_inches="tight")
+    return fig
+
+
+def example_names(examples_dir: str | os.PathLike[str]) -> list[str]:
+    """Names of the examples in an ``examples/`` folder (each has _rgb, _gt, _pred PNGs)."""
+    folder = Path(examples_dir)
+    if not folder.is_dir():
+        raise FileNotFoundError(
+            f"{folder} not found: `segment eval --checkpoint ...` writes examples/ for Fig. 4"
+        )
+    names = sorted(p.name[: -len("_rgb.png")] for p in folder.glob("*_rgb.png"))
+    if not names:
+        raise FileNotFoundError(f"{folder} holds no <name>_rgb.png examples")
+    return names
+
+
+def plot_examples(
+    examples_dir: str | os.PathLike[str],
+    max_examples: int = 6,
+    *,
+    axes: Any = None,
+    path: str | os.PathLike[str] | None = None,
+) -> Any:
+    """Fig. 4: one example per row: RGB, ground truth, prediction, predicted normals.
+
+    ``axes`` is a grid of (examples x 4) axes (or a flat list, row-major).
+    """
+    from matplotlib.patches import Patch
+    from PIL import Image
+
+    folder = Path(examples_dir)
+    names = example_names(folder)[:max_examples]
+    columns = len(EXAMPLE_COLUMNS)
+    if axes is None:
+        fig, grid = new_figure(columns, len(names), width=2.5, height=2.5, layout=None)
+    else:
+        fig, grid = figure_and_axes(_flat(axes))
+    if len(grid) != columns * len(names):
+        raise ValueError(f"{len(names)} examples need {len(names)} x {columns} axes, "
+                         f"got {len(grid)}")
+    for r, name in enumerate(names):
+        row = grid[r * columns : (r + 1) * columns]
+        for ax, (suffix, title) in zip(row, EXAMPLE_COLUMNS, strict=True):
+            ax.axis("off")
+            file = folder / f"{name}_{suffix}.png"
+            if file.is_file():
+                with Image.open(file) as image:
+                    ax.imshow(np.asarray(image.convert("RGB")))
+            else:
+                ax.text(0.5, 0.5, "no normals", ha="center", va="center", transform=ax.transAxes)
+            if r == 0:
+                ax.set_title(title, fontsize=9)
+        row[0].text(-0.05, 0.5, name, rotation=90, ha="right", va="center", fontsize=7,
+                    transform=row[0].transAxes)
+    handles = [
+        Patch(color=np.array(PALETTE[i]) / 255, label=a) for i, a in enumerate(AFFORDANCES, 1)
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=7, fontsize=8, frameon=False)
+    if axes is None:
+        fig.subplots_adjust(bottom=0.4 / fig.get_figheight(), wspace=0.02, hspace=0.05)
+    if path is not None:
+        save_figure(fig, path, bbox_inches="tight")
+    return fig

@@ -7,10 +7,16 @@ full frame's intrinsics. Cropping and resizing only change intrinsics, so the po
 same either way.
 
 Example:
-    >>> result = predict_file("runs/seed42", "mug.jpg", depth="mug_depth.png", tasks=["grasp"],
-    ...                       out_dir="out/")  # doctest: +SKIP
-    >>> result.packets[0].point  # doctest: +SKIP
-    (0.012, -0.034, 0.71)
+    >>> rgb = synth_root / "tools" / "cup_02" / "cup_02_00000001_rgb.jpg"
+    >>> depth = rgb.with_name("cup_02_00000001_depth.png")
+    >>> # seg_run is trained for one step: tau=0 takes the whole crop window as the mask
+    >>> result = predict_file(seg_run, rgb, depth=depth, out_dir=seg_out, tasks=("contain",),
+    ...                       tau=0.0)
+    >>> packet = result.packets[0]
+    >>> packet.task, packet.found, packet.pixel, packet.depth_source
+    ('contain', True, (39, 31), 'pixel')
+    >>> sorted(result.files)
+    ['labels', 'overlay', 'packets']
 """
 
 from __future__ import annotations
@@ -22,30 +28,18 @@ from typing import Any
 
 import numpy as np
 
+from affprobe.device import resolve_device
 from affprobe.io import atomic_path, write_json, write_run_info
-from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES, affordance_id
+from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES
 from affprobe.umd import KINECT_V1, UMD_HEIGHT, UMD_WIDTH, Intrinsics
-from segmentation.collapse import DEFAULT_TAU, collapse
+from segmentation.collapse import collapse
+from segmentation.config import DEFAULT_TAU, PredictConfig, configure
 from segmentation.grasp import GraspPacket, grasp_packets, intrinsics_tuple
+from segmentation.palette import PALETTE
 
 #: Length of the drawn normal arrow, metres (when depth is known) or pixels (when not).
 ARROW_METRES = 0.05
 ARROW_PIXELS = 40.0
-
-
-@dataclass
-class PredictConfig:
-    """What ``segment predict`` was asked for (written to ``run.json`` beside the outputs)."""
-
-    checkpoint: str
-    image: str
-    depth: str | None = None
-    intrinsics: tuple[float, float, float, float] | None = None
-    tasks: list[str] | None = None
-    tau: float = DEFAULT_TAU
-    out_dir: str | None = None
-    device: str = "cpu"
-    weights: str = "best"
 
 
 @dataclass
@@ -78,9 +72,12 @@ class PredictResult:
 
 
 def predict_maps(
-    model: Any, rgb: np.ndarray, crop: int, size: int, device: str = "cpu"
+    model: Any, rgb: np.ndarray, crop: int, size: int, device: Any = "cpu"
 ) -> Prediction:
-    """Run ``model`` on the centre ``crop`` window of an RGB uint8 image, resized to ``size``."""
+    """Run ``model`` on the centre ``crop`` window of an RGB uint8 image, resized to ``size``.
+
+    ``device`` is where the model is (a ``torch.device`` or a name such as ``cpu``).
+    """
     import torch
     import torch.nn.functional as F
 
@@ -102,6 +99,8 @@ def predict_maps(
         window = warp({"image": image}, crop_matrix((height, width), crop, size), (size, size))[
             "image"
         ]
+    if isinstance(device, str):
+        device = resolve_device(device)
     with torch.inference_mode():
         out = model(window[None].to(device))
     probs = torch.sigmoid(out["logits"].float()).cpu()
@@ -141,8 +140,6 @@ def render_overlay(
     (or 40 px along ``(n_x, n_y)`` when the point is unknown); a ring marks ``u_c``.
     """
     from PIL import Image, ImageDraw
-
-    from segmentation.seg_report import PALETTE
 
     out = np.asarray(rgb, dtype=np.float32).copy()
     classes = [p.class_id for p in packets] or list(range(1, NUM_AFFORDANCES + 1))
@@ -219,24 +216,25 @@ def predict_file(
     image: str | os.PathLike[str],
     *,
     depth: str | os.PathLike[str] | None = None,
-    intrinsics: Any | None = None,
-    tasks: list[str] | None = None,
-    tau: float = DEFAULT_TAU,
     out_dir: str | os.PathLike[str] | None = None,
-    device: str = "cpu",
-    weights: str = "best",
+    config: PredictConfig | None = None,
+    **settings: Any,
 ) -> PredictResult:
     """Predict on an image file and compute grasp packets (every class found, or ``tasks``).
 
-    With ``out_dir``: writes ``<stem>_overlay.png``, ``<stem>_labels.png`` (Eq. 3 label ids,
-    8-bit) and ``<stem>_packets.json``, plus ``run.json``.
+    ``config`` and/or ``settings`` (:class:`PredictConfig` fields: ``tasks``, ``intrinsics``,
+    ``tau``, ``device``, ``weights``) choose what is computed. With ``out_dir``: writes
+    ``<stem>_overlay.png``, ``<stem>_labels.png`` (Eq. 3 label ids, 8-bit) and
+    ``<stem>_packets.json``, plus ``run.json``.
     """
     from affprobe.umd import read_rgb
+    from segmentation.checkpoint import load_run
     from segmentation.evaluate import write_label_png
-    from segmentation.train import load_run
 
-    for task in tasks or []:
-        affordance_id(task)
+    if settings.get("intrinsics") is not None:  # also an Intrinsics object or a 3x3 K
+        settings["intrinsics"] = intrinsics_tuple(settings["intrinsics"])
+    config = configure(PredictConfig, config, **settings)
+    tasks = None if config.tasks is None else list(config.tasks)
     rgb = read_rgb(image)
     height, width = rgb.shape[:2]
     depth_map = None
@@ -247,26 +245,27 @@ def predict_file(
                 f"depth {depth} is {depth_map.shape[1]}x{depth_map.shape[0]} but image {image} "
                 f"is {width}x{height}"
             )
-    if intrinsics is None:
+    if config.intrinsics is None:
         k = intrinsics_tuple(default_intrinsics(height, width))
         source = f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to {width}x{height}"
     else:
-        k, source = intrinsics_tuple(intrinsics), "given"
-    model, config = load_run(checkpoint, device, weights)
-    prediction = predict_maps(model, rgb, config.crop, config.size, device)
+        k, source = intrinsics_tuple(config.intrinsics), "given"
+    device = resolve_device(config.device)
+    model, train_config = load_run(checkpoint, device, config.weights)
+    prediction = predict_maps(model, rgb, train_config.crop, train_config.size, device)
     packets = grasp_packets(
         prediction.probabilities,
         tasks,
         depth=depth_map,
         intrinsics=k,
         normals=prediction.normals,
-        tau=tau,
+        tau=config.tau,
     )
     result = PredictResult(packets, prediction, k, source)
     if out_dir is not None:
         out = Path(out_dir)
         stem = Path(image).stem
-        overlay = render_overlay(rgb, prediction, packets, k, tau)
+        overlay = render_overlay(rgb, prediction, packets, k, config.tau)
         from PIL import Image
 
         with atomic_path(out / f"{stem}_overlay.png") as tmp:
@@ -275,16 +274,7 @@ def predict_file(
         result.files["labels"] = write_label_png(out / f"{stem}_labels.png", prediction.labels)
         result.files["packets"] = out / f"{stem}_packets.json"
         write_json(result.files["packets"], result.as_dict())
-        config_out = PredictConfig(
-            str(checkpoint),
-            str(image),
-            None if depth is None else str(depth),
-            k,
-            tasks,
-            tau,
-            str(out),
-            device,
-            weights,
-        )
-        write_run_info(out, config_out, classes=list(AFFORDANCES))
+        write_run_info(out, config, checkpoint=str(checkpoint), image=str(image),
+                       depth=None if depth is None else str(depth), intrinsics_used=k,
+                       classes=list(AFFORDANCES))
     return result

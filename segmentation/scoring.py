@@ -8,7 +8,7 @@ Segmentation (Sec. 5, Eq. 17):
   per image and class, only where the class occurs in that image's ground truth, then averaged
   per class over those images and over classes. ``b2 = beta^2`` (0.3 as in the paper's Tab. 2).
 
-Deliberate departures from the toolkit's code (see the README, "The scoring protocol"):
+Deliberate departures from the toolkit's code (see ``docs/segmentation.md``, "Evaluation"):
 
 * Its call uses ``beta = 1`` and its formula writes ``beta`` where Margolin has ``beta^2`` in
   the denominator; the two agree only at ``beta = 1``. We use Margolin's formula with ``beta2``

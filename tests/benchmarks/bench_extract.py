@@ -9,8 +9,9 @@ instruction_only, image_only) in child processes with the same number of CPU thr
   the last token of every layer;
 * extract: ``probe extract --model <bench> --per-category N --threads T``.
 
-Printed: wall time and peak RSS of each child, then (last line) the speedup and the largest
-relative difference ``max |extract - naive| / max |naive|`` over (sample, layer).
+Printed, and recorded in ``docs/benchmarks.md`` (section ``extract``): wall time and peak RSS of
+each child, the speedup, and the largest relative difference ``max |extract - naive| / max
+|naive|`` over (sample, layer).
 
 Usage:
     python tests/benchmarks/bench_extract.py [--per-category 4] [--threads 1] [--work DIR]
@@ -111,6 +112,7 @@ def main() -> None:
         return
 
     import numpy as np
+    from record import record
 
     from probing.store import open_store
 
@@ -142,11 +144,27 @@ def main() -> None:
         ours, reference = store.states(condition), np.load(naive_out / f"{condition}.npy")
         scale = np.abs(reference).max(-1)
         worst = max(worst, float((np.abs(ours - reference).max(-1) / scale).max()))
-    print(
-        f"samples per condition: {len(store.index)}; image tokens per image: "
-        f"{image_tokens(model, order[0])}; store: {extract_out}"
-    )
-    print(f"speedup {wall_naive / wall_extract:.1f}x, max relative difference {worst:.2e}")
+    tokens = image_tokens(model, order[0])
+    speedup = wall_naive / wall_extract
+    print(f"samples per condition: {len(store.index)}; image tokens per image: {tokens}; "
+          f"store: {extract_out}")
+    print(f"speedup {speedup:.1f}x, max relative difference {worst:.2e}")
+    body = "\n".join([
+        f"Random Qwen3-VL ({config['num_hidden_layers']} layers, hidden {config['hidden_size']}, "
+        f"{tokens} image tokens per image); 340 instructions x {args.per_category} image(s) per "
+        f"category = {len(store.index)} samples per condition, conditions "
+        f"{', '.join(CONDITIONS)}; {args.threads} CPU thread(s) on both sides, each in its own "
+        "process (imports and model loading included).",
+        "",
+        "| run | wall time | peak RSS |",
+        "|---|---:|---:|",
+        f"| `probe extract` | {wall_extract:.1f} s | {rss_extract:.2f} GiB |",
+        f"| naive per-sample forward | {wall_naive:.1f} s | {rss_naive:.2f} GiB |",
+        "",
+        f"Speedup **{speedup:.1f}x**; max relative difference of the states "
+        f"(max |extract - naive| / max |naive| per sample and layer) {worst:.2e}.",
+    ])
+    record("extract", "Extraction vs the naive per-sample forward", body)
 
 
 if __name__ == "__main__":

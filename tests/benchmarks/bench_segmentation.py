@@ -7,7 +7,11 @@ Random weights, nothing downloaded::
     .venv/bin/python tests/benchmarks/bench_segmentation.py --backbones tiny --size 224
     .venv/bin/python tests/benchmarks/bench_segmentation.py --device cuda     # bf16 autocast
 
-Prints a Markdown table; ``--json FILE`` also writes the figures.
+Prints a Markdown table and records it in ``docs/benchmarks.md`` (section ``segmentation``);
+``--json FILE`` also writes the figures. "Peak step memory" on CPU is the growth of the
+process's peak RSS over the first training step (activations, gradients, AdamW state); on CUDA
+it is ``torch.cuda.max_memory_allocated``. "Backbone share" is the frozen backbone's forward
+time over a whole training step.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ def measure(backbone: str, size: int, steps: int, device: str, threads: int) -> 
     import torch
 
     from segmentation.backbone import random_backbone
-    from segmentation.model import AffordanceDecoderModel, ModelConfig, trained_parameter_count
+    from segmentation.config import ModelConfig
+    from segmentation.model import AffordanceDecoderModel, trained_parameter_count
 
     if threads:
         torch.set_num_threads(threads)
@@ -106,6 +111,26 @@ def measure(backbone: str, size: int, steps: int, device: str, threads: int) -> 
     }
 
 
+def table(results: list[dict], steps: int) -> str:
+    """The Markdown of the recorded section: one row per backbone."""
+    lines = [
+        f"Random weights, batch 1, {steps} timed steps after a warm-up step; AdamW on the "
+        "trained parameters.",
+        "",
+        "| backbone | input | device (threads) | trained params | train img/s | infer img/s "
+        "| backbone share of step | peak step memory |",
+        "|---|---|---|---:|---:|---:|---:|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['backbone']} | {r['size']} | {r['device']} ({r['threads']}) | "
+            f"{r['trained_parameters']:,} | {r['train_images_per_s']:.3f} | "
+            f"{r['inference_images_per_s']:.3f} | {r['backbone_share_of_step']:.0%} | "
+            f"{r['peak_step_memory_mib']:.0f} MiB ({r['memory_kind']}) |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backbones", default="tiny,dinov2-base")
@@ -119,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.one:
         print(json.dumps(measure(args.one, args.size, args.steps, args.device, args.threads)))
         return 0
+    from record import record
+
     results = []
     for backbone in args.backbones.split(","):
         out = subprocess.run(
@@ -141,18 +168,9 @@ def main(argv: list[str] | None = None) -> int:
             text=True,
         )
         results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(
-        "| backbone | input | device (threads) | trained params | train img/s | infer img/s "
-        "| backbone share of step | peak step memory |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    for r in results:
-        print(
-            f"| {r['backbone']} | {r['size']} | {r['device']} ({r['threads']}) | "
-            f"{r['trained_parameters']:,} | {r['train_images_per_s']:.3f} | "
-            f"{r['inference_images_per_s']:.3f} | {r['backbone_share_of_step']:.0%} | "
-            f"{r['peak_step_memory_mib']:.0f} MiB ({r['memory_kind']}) |"
-        )
+    body = table(results, args.steps)
+    print(body)
+    record("segmentation", "Segmentation model: speed and memory of a training step", body)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

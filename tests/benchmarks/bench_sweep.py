@@ -10,7 +10,8 @@ For every condition, layer and seed (41, 42, 43; phrase split, 952 / 408):
   ``StandardScaler`` + ``LogisticRegression(C=1)`` fitted one after another;
 * mlp: ``--probes mlp`` (Adam, all layers and seeds of a condition in one batch) against
   ``MLPClassifier(hidden_layer_sizes=(512,))``.
-It prints the accuracy agreement and, on its last line, both times and the ratios.
+It prints the accuracy agreement, both times and the ratios, and records them in
+``docs/benchmarks.md`` (section ``sweep``).
 
 Run (a few minutes for the linear part; the MLP loop takes long on 2 cores, see --sklearn-mlp):
 
@@ -38,8 +39,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-N_STATES, D, IMAGES, SEEDS = 29, 2048, 4, (41, 42, 43)
+N_STATES, D, IMAGES = 29, 2048, 4
 CONDITIONS = ("full", "instruction_only", "image_only")
+
+
+def seeds() -> tuple[int, ...]:
+    """The sweep's default seeds (one split per seed)."""
+    from probing.config import SweepConfig
+
+    return SweepConfig().seeds
 
 
 def make_index():
@@ -102,7 +110,7 @@ def sklearn_loop(
     from threadpoolctl import threadpool_limits
 
     y = store.index["affordance_id"].to_numpy()
-    acc = np.zeros((len(CONDITIONS), len(layers), len(SEEDS)))
+    acc = np.zeros((len(CONDITIONS), len(layers), len(splits)))
     elapsed = 0.0
     for ci, condition in enumerate(CONDITIONS):
         states = store.states(condition)
@@ -117,7 +125,7 @@ def sklearn_loop(
                 if kind == "linear":
                     model = LogisticRegression(C=1.0, max_iter=1000)
                 else:
-                    model = MLPClassifier(hidden_layer_sizes=(512,), random_state=SEEDS[si])
+                    model = MLPClassifier(hidden_layer_sizes=(512,), random_state=seeds()[si])
                 with warnings.catch_warnings(), threadpool_limits(threads):
                     warnings.simplefilter("ignore", ConvergenceWarning)
                     model.fit(Xtr, y[train])
@@ -129,10 +137,11 @@ def sklearn_loop(
 def ours(store, kind: str, out: Path, threads: int) -> tuple[float, np.ndarray, dict]:
     import json
 
-    from probing.sweep import SweepConfig, sweep
+    from probing.config import SweepConfig
+    from probing.layer_sweep import sweep
 
     start = time.perf_counter()
-    config = SweepConfig(probes=(kind,), seeds=SEEDS, threads=threads)
+    config = SweepConfig(probes=(kind,), threads=threads)
     result = sweep([store], out, config, progress=False)
     elapsed = time.perf_counter() - start
     acc = result.results[result.results.metric == "accuracy"]
@@ -142,13 +151,20 @@ def ours(store, kind: str, out: Path, threads: int) -> tuple[float, np.ndarray, 
     return elapsed, values, iterations
 
 
+def gaps(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Mean and max |accuracy gap| in points, over conditions and layers (seed means)."""
+    gap = 100 * np.abs(a.mean(-1) - b.mean(-1))
+    return float(gap.mean()), float(gap.max())
+
+
 def agreement(a: np.ndarray, b: np.ndarray) -> str:
-    gap = 100 * np.abs(a.mean(-1) - b.mean(-1))  # per condition and layer, seed means
-    return f"mean |gap| {gap.mean():.2f} pts, max {gap.max():.2f} pts (per-layer seed means)"
+    mean, worst = gaps(a, b)
+    return f"mean |gap| {mean:.2f} pts, max {worst:.2f} pts (per-layer seed means)"
 
 
 def main() -> None:
     import torch
+    from record import record
 
     import probing.probes  # noqa: F401  (imports scikit-learn: kept out of both timings)
     from probing.store import open_store, save_store
@@ -198,10 +214,10 @@ def main() -> None:
         f"store: {len(index)} x {N_STATES} x {D} x {len(CONDITIONS)} conditions, "
         f"ready in {time.perf_counter() - start:.0f} s"
     )
-    splits = [split_samples(index, seed, "phrase") for seed in SEEDS]
+    splits = [split_samples(index, seed, "phrase") for seed in seeds()]
     layers = list(range(N_STATES))
 
-    parts = []
+    parts, rows = [], []
     if not args.skip_linear:
         timed = []
         for threads in counts:
@@ -216,7 +232,7 @@ def main() -> None:
             sklearn_loop(store, "linear", layers, splits, sk_threads) for _ in range(args.repeat)
         ]
         t_sk, acc_sk = min(runs, key=lambda run: run[0])
-        fits = len(CONDITIONS) * N_STATES * len(SEEDS)
+        fits = len(CONDITIONS) * N_STATES * len(splits)
         print(
             f"linear, sklearn loop ({fits} fits, {sk_threads} threads): {t_sk:.1f} s "
             f"(runs {[round(run[0], 1) for run in runs]})"
@@ -227,6 +243,8 @@ def main() -> None:
                 f"linear: ours {t_ours:.1f} s ({threads} thr.) vs sklearn {t_sk:.1f} s "
                 f"({sk_threads} thr.) ({t_sk / t_ours:.1f}x)"
             )
+            rows.append((f"linear, ours on {threads} thread(s), scikit-learn on {sk_threads}",
+                         t_ours, t_sk, gaps(acc_ours, acc_sk)))
 
     if not args.skip_mlp:
         threads = counts[0]
@@ -244,8 +262,29 @@ def main() -> None:
         print(f"mlp, sklearn loop: {m_sk:.1f} s{note}")
         print(f"mlp accuracy agreement: {agreement(macc_ours[:, sk_layers], macc_sk)}")
         parts.append(f"mlp: ours {m_ours:.1f} s vs sklearn {m_sk:.1f} s ({m_sk / m_ours:.1f}x)")
+        label = f"MLP, {threads} thread(s) each" + note
+        rows.append((label, m_ours, m_sk, gaps(macc_ours[:, sk_layers], macc_sk)))
     print(f"load at the end {os.getloadavg()}")
     print(" | ".join(parts))
+    if rows:
+        record("sweep", "Sweep vs a loop of scikit-learn fits", report_body(rows, args.repeat))
+
+
+def report_body(rows, repeat: int) -> str:
+    """The markdown of the recorded section: one row per timed comparison."""
+    lines = [
+        f"Synthetic store of the paper's size: {IMAGES * 340} samples x {N_STATES} hidden states "
+        f"x d {D} x {len(CONDITIONS)} conditions, seeds {', '.join(map(str, seeds()))} (phrase "
+        f"split), every layer; imports outside the timings"
+        + (f"; the fastest of {repeat} runs." if repeat > 1 else "."),
+        "",
+        "| run | ours | scikit-learn loop | ratio | accuracy gap (mean, max) |",
+        "|---|---:|---:|---:|---|",
+    ]
+    for label, ours_s, sklearn_s, (mean, worst) in rows:
+        lines.append(f"| {label} | {ours_s:.1f} s | {sklearn_s:.1f} s | "
+                     f"**{sklearn_s / ours_s:.1f}x** | {mean:.2f}, {worst:.2f} pts |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

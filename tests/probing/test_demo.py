@@ -1,6 +1,7 @@
 """The demo end to end (shrunk: 2 images per category, 2 seeds, a small MLP), and the probes
 against scikit-learn on a store of the tiny model."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -13,37 +14,42 @@ from sklearn.neural_network import MLPClassifier
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
+from probing.config import MLPSettings
 from probing.pipeline import DEMO_NOTE, demo, demo_config
 from probing.probes import fit_mlp_stack
 from probing.store import open_store
-from probing.sweep import MLPSettings
 from prompts.splits import split_samples
 
 SEEDS = (41, 42)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One thread: the machine running the suite is shared, and torch's OpenMP threads stall
-    when a core is busy (measured up to 10x slower); results do not depend on it."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
+def demo_run(tmp_path_factory, tiny_cache):
+    """The shrunk demo, with the session's private cache (tiny-control is built there) and a
+    small synthetic image set in the UMD layout."""
+    from affprobe.synth import render_dataset
+
+    images = render_dataset(tmp_path_factory.mktemp("umd") / "synth", 2, 1, height=120,
+                            width=160, progress=False)
     out = tmp_path_factory.mktemp("demo")
-    config = demo_config(
-        out,
-        per_category=2,
-        seeds=SEEDS,
-        mlp=MLPSettings(hidden=32, lr=0.01, max_epochs=10),
-        bootstrap=100,
-        permutations=100,
+    config = demo_config(out)
+    config = dataclasses.replace(
+        config,
+        extract=dataclasses.replace(config.extract, per_category=2, images=str(images)),
+        sweep=dataclasses.replace(
+            config.sweep, seeds=SEEDS, mlp=MLPSettings(hidden=32, lr=0.01, max_epochs=10),
+            bootstrap=100, permutations=100,
+        ),
     )
-    return out, demo(out, config=config, progress=False)
+    before = torch.get_num_threads()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AFFPROBE_CACHE", str(tiny_cache))
+        torch.set_num_threads(1)
+        try:
+            return out, demo(out, config=config, progress=False)
+        finally:
+            torch.set_num_threads(before)
 
 
 def test_demo_writes_a_report_that_opens_with_its_plots(demo_run):

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from test_extract_helpers import small_image_set, tiny_cache_dir
 
+from probing.config import ExtractConfig
 from probing.extract import extract_store
 from probing.samples import mismatch_map
 from probing.store import INDEX_COLUMNS
@@ -20,29 +20,10 @@ CONDITIONS4 = ("full", "instruction_only", "image_only", "mismatched")
 TOLERANCE = 1e-5  # relative: max |ours - reference| / max |reference| per (sample, layer)
 
 
-@pytest.fixture(scope="session")
-def tiny_cache(tmp_path_factory):
-    return tiny_cache_dir(tmp_path_factory)
-
-
-@pytest.fixture
-def tiny_env(tiny_cache, monkeypatch):
-    """``cache_dir()`` points at the session's cache; returns the tiny model's folder."""
-    monkeypatch.setenv("AFFPROBE_CACHE", str(tiny_cache))
-    return tiny_cache / "models" / "tiny"
-
-
-@pytest.fixture(scope="session")
-def small_set(tmp_path_factory):
-    return small_image_set(tmp_path_factory)
-
-
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def extract(out, model="tiny", *, instructions, images, **settings):
+    """``extract_store`` of ``model`` into ``out`` with the given extraction settings."""
+    config = ExtractConfig(model=str(model), out=str(out), **settings)
+    return extract_store(config, instructions=instructions, images=images, progress=False)
 
 
 def reference_states(model_dir, index: pd.DataFrame, condition: str, pool: str) -> np.ndarray:
@@ -79,8 +60,11 @@ def relative_error(ours: np.ndarray, reference: np.ndarray) -> float:
     return float((np.abs(ours - reference).max(-1) / np.abs(reference).max(-1)).max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pool", ["last", "mean"])
-def test_states_equal_a_plain_per_sample_forward(tmp_path, tiny_env, small_set, one_thread, pool):
+def test_states_equal_a_plain_per_sample_forward(
+    tmp_path, tiny_env, small_set, one_torch_thread, pool
+):
     instructions, images = small_set
     from transformers import AutoProcessor
 
@@ -89,15 +73,13 @@ def test_states_equal_a_plain_per_sample_forward(tmp_path, tiny_env, small_set, 
     batches = [lengths[k : k + 3] for k in range(0, len(lengths), 3)]
     assert any(len(set(b)) > 1 for b in batches), "the test needs mixed-length batches"
 
-    store = extract_store(
-        "tiny",
+    store = extract(
         tmp_path / "store",
         conditions=CONDITIONS4,
         images=images,
         instructions=instructions,
         batch_size=3,
         pool=pool,
-        progress=False,
     )
     assert store.manifest["num_layers"] == 5 and store.manifest["pooling"] == pool
     for condition in CONDITIONS4:
@@ -114,18 +96,12 @@ def base_store(tmp_path_factory, tiny_cache, small_set):
     out = tmp_path_factory.mktemp("base") / "store"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("AFFPROBE_CACHE", str(tiny_cache))
-        extract_store(
-            "tiny",
-            out,
-            conditions=CONDITIONS4,
-            images=images,
-            instructions=instructions,
-            batch_size=4,
-            progress=False,
-        )
+        extract(out, conditions=CONDITIONS4, images=images, instructions=instructions,
+                batch_size=4)
     return out
 
 
+@pytest.mark.slow
 def test_store_is_readable_without_the_package_and_deduplicates(base_store, small_set):
     from safetensors.numpy import load_file
 
@@ -183,6 +159,7 @@ def test_store_is_readable_without_the_package_and_deduplicates(base_store, smal
     )
 
 
+@pytest.mark.slow
 def test_mismatched_shows_an_image_of_another_category(base_store, small_set):
     index = pd.read_csv(base_store / "index.csv", keep_default_na=False)
     _, images = small_set
@@ -211,6 +188,7 @@ def test_mismatched_shows_an_image_of_another_category(base_store, small_set):
         assert set(CATEGORY_AFFORDANCES[category]) & set(CATEGORY_AFFORDANCES[other]) <= {"grasp"}
 
 
+@pytest.mark.slow
 def test_rerun_is_a_no_op_and_no_resume_recomputes_the_same_bytes(
     tmp_path, base_store, tiny_env, small_set
 ):
@@ -218,15 +196,16 @@ def test_rerun_is_a_no_op_and_no_resume_recomputes_the_same_bytes(
     out = tmp_path / "store"
     shutil.copytree(base_store, out)
     before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
-    kwargs = dict(images=images, instructions=instructions, batch_size=4, progress=False)
-    extract_store("tiny", out, conditions=CONDITIONS4, **kwargs)
+    kwargs = dict(images=images, instructions=instructions, batch_size=4)
+    extract(out, conditions=CONDITIONS4, **kwargs)
     assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == before
-    extract_store("tiny", out, conditions=CONDITIONS4, resume=False, **kwargs)
+    extract(out, conditions=CONDITIONS4, resume=False, **kwargs)
     for name, (mtime, data) in before.items():
         if name.endswith(".safetensors") or name == "index.csv":
             assert (out / name).stat().st_mtime_ns != mtime and (out / name).read_bytes() == data
 
 
+@pytest.mark.slow
 def test_adding_a_condition_keeps_the_existing_files(tmp_path, base_store, tiny_env, small_set):
     instructions, images = small_set
     out = tmp_path / "store"
@@ -236,14 +215,8 @@ def test_adding_a_condition_keeps_the_existing_files(tmp_path, base_store, tiny_
     manifest["conditions"] = ["full", "instruction_only", "image_only"]
     (out / "manifest.json").write_text(json.dumps(manifest))
     kept = {c: (out / f"{c}.safetensors").read_bytes() for c in manifest["conditions"]}
-    store = extract_store(
-        "tiny",
-        out,
-        conditions=("mismatched",),
-        images=images,
-        instructions=instructions,
-        batch_size=4,
-        progress=False,
+    store = extract(
+        out, conditions=("mismatched",), images=images, instructions=instructions, batch_size=4
     )
     assert store.manifest["conditions"] == list(CONDITIONS4)
     assert {c: (out / f"{c}.safetensors").read_bytes() for c in kept} == kept
@@ -256,6 +229,7 @@ def test_adding_a_condition_keeps_the_existing_files(tmp_path, base_store, tiny_
     assert relative_error(store.states("mismatched"), reference) <= TOLERANCE
 
 
+@pytest.mark.slow
 def test_a_store_of_another_model_or_prompt_set_is_refused(
     tmp_path, base_store, tiny_env, small_set
 ):
@@ -266,14 +240,14 @@ def test_a_store_of_another_model_or_prompt_set_is_refused(
     shutil.copytree(base_store, out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     other = build_tiny_model(tmp_path / "other-model", TinySpec(seed=7), tokenizer_corpus())
-    kwargs = dict(images=images, batch_size=4, progress=False)
+    kwargs = dict(images=images, batch_size=4)
     with pytest.raises(ValueError, match="weights_fingerprint") as err:
-        extract_store(str(other), out, instructions=instructions, **kwargs)
+        extract(out, other, instructions=instructions, **kwargs)
     assert "'tiny'" in str(err.value) and "other-model" in str(err.value)
     with pytest.raises(ValueError, match="prompt_set_hash"):
-        extract_store("tiny", out, instructions=instructions[:-1], **kwargs)
+        extract(out, instructions=instructions[:-1], **kwargs)
     with pytest.raises(ValueError, match="pooling"):
-        extract_store("tiny", out, instructions=instructions, pool="mean", **kwargs)
+        extract(out, instructions=instructions, pool="mean", **kwargs)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
@@ -282,43 +256,44 @@ def test_bad_input_gives_one_clear_error_and_writes_nothing(tmp_path, tiny_env, 
 
     instructions, images = small_set
     out = tmp_path / "store"
-    kwargs = dict(instructions=instructions, images=images, progress=False)
+    kwargs = dict(instructions=instructions, images=images)
     with pytest.raises(ValueError, match="unknown condition 'fulll'"):
-        extract_store("tiny", out, conditions=("fulll",), **kwargs)
+        extract(out, conditions=("fulll",), **kwargs)
     with pytest.raises(ValueError, match="unknown model 'tinyy'.*tiny, tiny-control, psi0"):
-        extract_store("tinyy", out, **kwargs)
+        extract(out, "tinyy", **kwargs)
     with pytest.raises(CheckpointNotFoundError, match="psi-model.*--allow-download"):
-        extract_store("psi0", out, **kwargs)
+        extract(out, "psi0", **kwargs)
     corrupt = tmp_path / "corrupt.png"
     corrupt.write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
     bad = {**images, "bowl": [corrupt, images["bowl"][1]]}
     with pytest.raises(ValueError, match=f"image file {corrupt} is corrupt"):
-        extract_store("tiny", out, **{**kwargs, "images": bad})
+        extract(out, **{**kwargs, "images": bad})
     missing = {**images, "bowl": [tmp_path / "nope.png"]}
     with pytest.raises(FileNotFoundError, match="nope.png not found"):
-        extract_store("tiny", out, **{**kwargs, "images": missing})
+        extract(out, **{**kwargs, "images": missing})
     with pytest.raises(ValueError, match="no images for categories \\['bowl'\\]"):
-        extract_store("tiny", out, **{**kwargs, "images": {c: images[c] for c in ("knife", "mug")}})
+        extract(out, **{**kwargs, "images": {c: images[c] for c in ("knife", "mug")}})
     assert not out.exists()
     out.mkdir()
     (out / "notes.txt").write_text("mine")
     with pytest.raises(FileExistsError, match="not empty and holds no activation store"):
-        extract_store("tiny", out, **kwargs)
+        extract(out, **kwargs)
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
 
 
 def test_the_protocol_has_1360_samples_and_computes_each_unique_input_once():
     from affprobe.taxonomy import CATEGORIES
-    from probing.extract import plan_units
-    from probing.samples import build_samples, input_key, unique_inputs
-    from prompts import load_instructions
+    from probing.extract.plan import plan_units
+    from probing.samples import build_protocol, input_key
 
     images = {c: [f"/img/{c}_{k}.png" for k in range(4)] for c in CATEGORIES}
-    samples = build_samples(load_instructions(), images)
-    assert len(samples) == 1360
-    counts = {c: len(unique_inputs(samples, [c])) for c in CONDITIONS4}
+    protocol = build_protocol(None, images, CONDITIONS4)
+    samples = protocol.samples
+    assert len(samples) == 1360 and protocol.conditions == list(CONDITIONS4)
+    assert len(protocol.image_paths) == 68
+    counts = {c: len(protocol.inputs([c])) for c in CONDITIONS4}
     assert counts == {"full": 1360, "instruction_only": 340, "image_only": 68, "mismatched": 1360}
-    keys = unique_inputs(samples, CONDITIONS4)
+    keys = protocol.inputs()
     assert len(keys) == 1360 + 340 + 68 + 1360
     units = plan_units(keys, {k: len(k.instruction) for k in keys}, batch_size=8)
     image_units = [u for u in units if u.image]
@@ -331,30 +306,12 @@ def test_the_protocol_has_1360_samples_and_computes_each_unique_input_once():
     assert {input_key(s, c) for s in samples for c in CONDITIONS4} == set(keys)
 
 
-def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
-    from probing.cli import main
-
-    assert main(["extract", "--model", "nope", "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "registry names: tiny" in err
-    with pytest.raises(SystemExit) as exit_info:
-        main(["extract", "--model", "tiny", "--out", str(tmp_path), "--conditions", "full,bogus"])
-    assert exit_info.value.code == 2
-    assert "unknown condition 'bogus'" in capsys.readouterr().err
-    assert not (tmp_path / "o").exists()
-
-
 @pytest.mark.parametrize(("dtype", "stored"), [("bfloat16", "float32"), ("float16", "float16")])
 def test_states_keep_the_model_precision(tmp_path, tiny_env, small_set, dtype, stored):
     instructions, images = small_set
-    store = extract_store(
-        "tiny",
-        tmp_path / "store",
-        conditions=("full",),
-        images=images,
-        instructions=instructions[:4],
+    store = extract(
+        tmp_path / "store", conditions=("full",), images=images, instructions=instructions[:4],
         dtype=dtype,
-        progress=False,
     )
     states = store.states("full")
     assert states.dtype == np.dtype(stored) and store.manifest["dtype"] == stored

@@ -12,38 +12,46 @@ import time
 from pathlib import Path
 
 import pytest
-from test_extract_helpers import small_image_set, tiny_cache_dir
 
-from probing.extract import PARTIAL_DIR, extract_store
+from probing.config import ExtractConfig
+from probing.extract import extract_store
+from probing.extract.plan import PARTIAL_DIR
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
 CONDITIONS = ("full", "instruction_only", "image_only", "mismatched")
 BATCH_SIZE = 2
 
 SCRIPT = """
 import json, sys
 from prompts import load_instructions
+from probing.config import ExtractConfig
 from probing.extract import extract_store
 
 args = json.loads(open(sys.argv[1]).read())
 by_id = {i.id: i for i in load_instructions()}
+config = ExtractConfig(
+    model="tiny", out=args["out"], conditions=args["conditions"], batch_size=args["batch_size"]
+)
 extract_store(
-    "tiny",
-    args["out"],
-    conditions=args["conditions"],
+    config,
     images=args["images"],
     instructions=[by_id[i] for i in args["instructions"]],
-    batch_size=args["batch_size"],
     progress=False,
 )
 """
 
 
+def extract(out, batch_size, instructions, images):
+    config = ExtractConfig(model="tiny", out=str(out), conditions=CONDITIONS, batch_size=batch_size)
+    return extract_store(config, images=images, instructions=instructions, progress=False)
+
+
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, tiny_cache, small_set):
     """The tiny model's cache, the small set, and the one-process reference store."""
-    cache = tiny_cache_dir(tmp_path_factory)
-    instructions, images = small_image_set(tmp_path_factory)
+    cache = tiny_cache
+    instructions, images = small_set
     root = tmp_path_factory.mktemp("processes")
     args = {
         "conditions": list(CONDITIONS),
@@ -54,15 +62,7 @@ def setup(tmp_path_factory):
     (root / "script.py").write_text(SCRIPT)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("AFFPROBE_CACHE", str(cache))
-        reference = extract_store(
-            "tiny",
-            root / "reference",
-            conditions=CONDITIONS,
-            images=images,
-            instructions=instructions,
-            batch_size=BATCH_SIZE,
-            progress=False,
-        )
+        reference = extract(root / "reference", BATCH_SIZE, instructions, images)
     env = {**os.environ, "AFFPROBE_CACHE": str(cache), "HF_HUB_OFFLINE": "1"}
     return {"root": root, "args": args, "env": env, "reference": reference.path, "set": (
         instructions, images)}  # fmt: skip
@@ -105,12 +105,11 @@ def test_a_killed_run_resumes_to_the_uninterrupted_store(setup, monkeypatch):
 
     monkeypatch.setenv("AFFPROBE_CACHE", setup["env"]["AFFPROBE_CACHE"])
     instructions, images = setup["set"]
-    kwargs = dict(images=images, instructions=instructions, progress=False)
     with pytest.raises(ValueError, match="partial run with other settings: batch_size: 2 there"):
-        extract_store("tiny", out, conditions=CONDITIONS, batch_size=3, **kwargs)
+        extract(out, 3, instructions, images)
     assert sorted(p.name for p in partial.glob("*.safetensors")) == chunks
 
-    extract_store("tiny", out, conditions=CONDITIONS, batch_size=BATCH_SIZE, **kwargs)
+    extract(out, BATCH_SIZE, instructions, images)
     assert store_bytes(out) == store_bytes(setup["reference"])
     assert not partial.exists()
 

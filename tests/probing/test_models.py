@@ -7,7 +7,6 @@ import shutil
 
 import pytest
 import torch
-from test_extract_helpers import tiny_cache_dir
 
 from affprobe.checkpoints import CheckpointNotFoundError
 from affprobe.io import sha256_file
@@ -15,6 +14,7 @@ from probing.models import (
     REGISTRY,
     config_hash,
     load_model,
+    num_hidden_states,
     resolve_dtype,
     resolve_model,
     weights_fingerprint,
@@ -22,8 +22,8 @@ from probing.models import (
 
 
 @pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    return tiny_cache_dir(tmp_path_factory) / "models" / "tiny"
+def tiny_dir(tiny_model_dir):
+    return tiny_model_dir
 
 
 @pytest.fixture
@@ -32,14 +32,6 @@ def empty_hub_cache(tmp_path, monkeypatch):
 
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
     return tmp_path / "hub"
-
-
-def test_registry_names_the_paper_models():
-    assert list(REGISTRY) == ["tiny", "tiny-control", "psi0", "psi0-egodex", "qwen3-vl-2b"]
-    assert REGISTRY["psi0"].source == REGISTRY["psi0-egodex"].source == "USC-PSI-Lab/psi-model"
-    assert REGISTRY["psi0"].subfolder == "psi0/pre.fast.1by1.2601091803.ckpt.ego200k.he30k"
-    assert REGISTRY["psi0-egodex"].subfolder == "psi0/pre.fast.egodex.2512241941.ckpt200k"
-    assert REGISTRY["qwen3-vl-2b"].source == "Qwen/Qwen3-VL-2B-Instruct"
 
 
 def test_unknown_or_absent_models_give_one_clear_error(tmp_path, empty_hub_cache):
@@ -66,7 +58,14 @@ def test_checkpoint_overrides_where_a_registry_model_is_read(tmp_path):
 def test_tiny_model_round_trips_through_the_auto_classes(tiny_dir):
     from PIL import Image
 
-    loaded = load_model(tiny_dir, dtype="auto", device="cpu")
+    resolved = resolve_model(tiny_dir)
+    assert resolved == (tiny_dir.name, tiny_dir, None)
+    loaded = load_model(resolved, dtype="auto", device="cpu")
+    # The number of hidden states read from config.json alone is the model's own count.
+    inputs = loaded.processor.tokenizer(["hi"], return_tensors="pt")
+    with torch.no_grad():
+        hidden = loaded.model(**inputs, output_hidden_states=True).hidden_states
+    assert num_hidden_states(tiny_dir) == len(hidden) == loaded.num_layers
     assert type(loaded.model).__name__ == "Qwen3VLForConditionalGeneration"
     assert (loaded.num_layers, loaded.hidden_size, loaded.dtype) == (5, 64, torch.float32)
     processor, config = loaded.processor, loaded.model.config
@@ -121,6 +120,8 @@ def test_unsupported_or_incomplete_folders_are_refused(tmp_path, tiny_dir):
     empty.mkdir()
     with pytest.raises(FileNotFoundError, match="no config.json"):
         load_model(empty, device="cpu")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        num_hidden_states(empty)
     other = tmp_path / "other"
     shutil.copytree(tiny_dir, other)
     config = json.loads((other / "config.json").read_text())

@@ -12,18 +12,10 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from probing import probes
-from probing.probes import LinearProbe, MLPProbe, fit_linear_stack, fit_mlp_stack
+from probing.probes import LinearProbe, MLPProbe, fit_linear_stack, fit_mlp_stack, linear
+from probing.probes.mlp import _adam_steps
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One thread: the machine running the suite is shared, and torch's OpenMP threads stall
-    when a core is busy (measured up to 10x slower); results do not depend on it."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def planted(n=420, d=12, k=4, strength=1.2, seed=0):
@@ -72,6 +64,7 @@ def objective_and_gradient(Z, y, W, b, C=1.0):
     return f, np.abs(gradient).max()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bf16_warmup", [False, True])
 def test_batched_linear_equals_separate_fits(bf16_warmup):
     """Every (layer, seed) problem of a stack is the problem fitted alone, on either path."""
@@ -120,7 +113,7 @@ def test_curvature_is_the_second_derivative_along_a_direction():
     y = torch.from_numpy(rng.integers(0, K, (S, N)))
     weight = torch.from_numpy(rng.random((S, 1, N)))
     onehot = torch.nn.functional.one_hot(y, K).double().transpose(1, 2)
-    obj = probes._LinearObjective(torch.zeros(G, N, 8, dtype=torch.float64), onehot, weight, None)
+    obj = linear.LinearObjective(torch.zeros(G, N, 8, dtype=torch.float64), onehot, weight, None)
     prob = torch.softmax(z, 2)
     h = 1e-4  # float64: truncation and rounding errors both about 1e-8 relative
     ce = obj.cross_entropy
@@ -147,7 +140,7 @@ def test_preconditioner_keeps_the_optimum_and_saves_iterations(monkeypatch):
         Xt, torch.from_numpy(y), train, 4, tol=1e-6, bf16_warmup=False
     )
     with_basis = fit()
-    monkeypatch.setattr(probes, "PRECONDITION_RANK", 0)
+    monkeypatch.setattr(linear, "PRECONDITION_RANK", 0)
     plain = fit()
     scale = plain.coef.abs().max()
     assert (with_basis.coef - plain.coef).abs().max() < 1e-2 * scale
@@ -159,12 +152,12 @@ def test_preconditioner_keeps_the_optimum_and_saves_iterations(monkeypatch):
 def test_principal_basis_spans_the_leading_singular_vectors():
     """Against a full SVD (numpy) on a matrix with a spectral gap after the 32nd value."""
     rng = np.random.default_rng(3)
-    r = probes.PRECONDITION_RANK
+    r = linear.PRECONDITION_RANK
     U, _ = np.linalg.qr(rng.normal(size=(300, 300)))
     V, _ = np.linalg.qr(rng.normal(size=(200, 200)))
     s = np.concatenate([np.linspace(50, 20, r), np.linspace(2, 0.1, 200 - r)])
     A = (U[:, :200] * s) @ V.T
-    basis, shrink = probes._principal_basis(torch.from_numpy(A).float()[None], 1e-3)
+    basis, shrink = linear._principal_basis(torch.from_numpy(A).float()[None], 1e-3)
     assert basis.shape == (1, 200, r)
     torch.testing.assert_close(basis[0].T @ basis[0], torch.eye(r), atol=1e-4, rtol=0)
     cosines = np.linalg.svd(V[:, :r].T @ basis[0].double().numpy(), compute_uv=False)
@@ -177,7 +170,7 @@ def test_orthonormal_spans_the_columns_also_when_they_are_dependent():
     """Cholesky QR where it is well posed, Householder QR where it is not (rank 20 of 40)."""
     A = np.random.default_rng(5).normal(size=(2, 300, 40))
     A[1, :, 20:] = A[1, :, :20] @ np.random.default_rng(6).normal(size=(20, 20))
-    Q = probes._orthonormal(torch.from_numpy(A).float()).double().numpy()
+    Q = linear._orthonormal(torch.from_numpy(A).float()).double().numpy()
     for q, a in zip(Q, A, strict=True):
         np.testing.assert_allclose(q.T @ q, np.eye(40), atol=1e-5)
         assert np.abs(a - q @ (q.T @ a)).max() < 1e-5 * np.abs(a).max()  # spans A's columns
@@ -200,7 +193,7 @@ def test_adam_steps_follow_mlpclassifiers_update():
     stepping = torch.tensor([[True, True, False], [True, True, True]])
     before = [t.clone() for t in (*params, *moments)]
     lr, b1, b2, eps = 1e-3, 0.9, 0.999, 1e-8
-    probes._adam_steps(params, grads, moments, steps, stepping, lr, b1, b2, eps)
+    _adam_steps(params, grads, moments, steps, stepping, lr, b1, b2, eps)
     for i, (p0, g) in enumerate(zip(before[:2], grads, strict=True)):
         m0, v0 = before[2 + 2 * i].double(), before[3 + 2 * i].double()
         g = g.double()
@@ -237,6 +230,7 @@ def test_training_statistics_ignore_test_rows():
 
 
 @pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+@pytest.mark.slow
 def test_mlp_matches_mlpclassifier_accuracy():
     """Same loss, init scheme, Adam and stopping rule: test accuracy within 1.5 points on average
     over 3 problems of different difficulty (2 seeds each)."""

@@ -148,6 +148,7 @@ def test_generator_output_equals_the_shipped_file(shipped):
     assert render_jsonl(build_instructions()) == DEFAULT_PATH.read_text(encoding="utf-8")
 
 
+@pytest.mark.slow
 def test_generate_module_rebuilds_byte_identically(tmp_path):
     out = tmp_path / "instructions.v1.jsonl"
     run = [sys.executable, "-m", "prompts.generate"]
@@ -348,7 +349,7 @@ def test_probe_prompts_reports_a_missing_file(tmp_path, capsys):
 
 def test_package_data_globs_include_the_shipped_file():
     tomllib = pytest.importorskip("tomllib")
-    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
     globs = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]["prompts"]
     assert any(fnmatch.fnmatch(DEFAULT_PATH.name, g) for g in globs)
     assert DEFAULT_PATH.is_file()

@@ -1,4 +1,5 @@
-"""Reports from sweep folders: plots, Tab. 6, best layers, linear vs MLP; the CLI layer."""
+"""Reports from sweeps (folders or results in memory): plots, Tab. 6, best layers, linear vs
+MLP; the CLI layer."""
 
 import json
 
@@ -6,32 +7,36 @@ import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
-from test_sweep import FAST_MLP, IDENTITY, MERGED, planted_store
 
 from probing.cli import main
-from probing.report import report
-from probing.sweep import SweepConfig, sweep
-
-CONFIG = dict(
-    probes=("linear", "mlp"), seeds=(41, 42), mlp=FAST_MLP, bootstrap=200, permutations=200
-)
+from probing.config import ReportConfig, SweepConfig
+from probing.layer_sweep import sweep
+from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
+from probing.reports import report
+from probing.results import load_sweep
 
 
 @pytest.fixture(scope="module")
-def sweeps(tmp_path_factory):
+def sweeps(tmp_path_factory, planted, fast_mlp):
     root = tmp_path_factory.mktemp("report")
-    a = planted_store(root / "store_a", model="A")
-    b = planted_store(
-        root / "store_b", model="B", full={2: IDENTITY, 4: IDENTITY}, text={2: MERGED, 4: IDENTITY}
+    a = planted.store(root / "store_a", model="A")
+    identity, merged = planted.IDENTITY, planted.MERGED
+    b = planted.store(
+        root / "store_b", model="B", full={2: identity, 4: identity}, text={2: merged, 4: identity}
     )
-    sweep([a], root / "sweep_a", SweepConfig(**CONFIG), progress=False)
-    sweep([b], root / "sweep_b", SweepConfig(**CONFIG), progress=False)
-    path = report([root / "sweep_a", root / "sweep_b"], root / "out", note="synthetic stores")
-    return root, path
+    config = SweepConfig(
+        probes=("linear", "mlp"), seeds=(41, 42), mlp=fast_mlp, bootstrap=200, permutations=200
+    )
+    results = [sweep([a], root / "sweep_a", config, progress=False),
+               sweep([b], root / "sweep_b", config, progress=False)]
+    path = report([root / "sweep_a", root / "sweep_b"], root / "out",
+                  ReportConfig(note="synthetic stores"))
+    return root, path, results
 
 
+@pytest.mark.slow
 def test_report_opens_with_its_plots(sweeps):
-    root, path = sweeps
+    root, path, _ = sweeps
     lines = [line for line in path.read_text().splitlines() if line.strip()]
     assert lines[0].startswith("# ")
     assert lines[1] == "![Fig. 5 left: accuracy by layer (linear)](accuracy_by_layer.png)"
@@ -59,8 +64,9 @@ def delta_of(root):
     return pd.concat([pd.read_csv(root / f"sweep_{m}" / "delta.csv") for m in "ab"])
 
 
+@pytest.mark.slow
 def test_table6_is_the_last_layer_of_each_model(sweeps):
-    root, _ = sweeps
+    root, _, _ = sweeps
     s = summary_of(root)
     s = s[(s.probe == "linear") & (s.metric == "accuracy") & (s.layer == 4)]
     md = (root / "out" / "tables" / "table6.md").read_text()
@@ -80,8 +86,9 @@ def test_table6_is_the_last_layer_of_each_model(sweeps):
     assert r"\begin{tabular}" in tex and r"instruction\_only" in tex and r"$\pm$" in tex
 
 
+@pytest.mark.slow
 def test_best_layers_are_the_argmax(sweeps):
-    root, _ = sweeps
+    root, _, _ = sweeps
     s = summary_of(root)
     full = s[(s.condition == "full") & (s.metric == "accuracy")]
     d = delta_of(root)
@@ -96,8 +103,9 @@ def test_best_layers_are_the_argmax(sweeps):
     assert best.loc[("B", "linear"), "best_delta_layer"] == 2
 
 
+@pytest.mark.slow
 def test_linear_vs_mlp_pairs_both_probes(sweeps):
-    root, _ = sweeps
+    root, _, _ = sweeps
     s = summary_of(root)
     s = s[(s.metric == "accuracy") & (s.layer == 4)].set_index(["model", "condition", "probe"])
     table = pd.read_csv(root / "out" / "tables" / "linear_vs_mlp.csv")
@@ -108,64 +116,89 @@ def test_linear_vs_mlp_pairs_both_probes(sweeps):
         assert row["mlp_mean"] == pytest.approx(s.loc[(*key, "mlp"), "mean"])
 
 
-def test_reports_refuse_mismatched_results(sweeps, tmp_path):
-    root, _ = sweeps
+@pytest.mark.slow
+def test_reports_refuse_mismatched_results(sweeps, tmp_path, planted):
+    root, _, _ = sweeps
     with pytest.raises(ValueError, match="model 'A' appears in both"):
         report([root / "sweep_a", root / "sweep_a"], tmp_path / "x")
     other = tmp_path / "seeds"
-    store = planted_store(tmp_path / "store_c", model="C")
-    sweep(
-        [store],
-        other,
-        SweepConfig(seeds=(7,), layers="4", bootstrap=0, permutations=0),
-        progress=False,
-    )
+    store = planted.store(tmp_path / "store_c", model="C")
+    sweep([store], other, SweepConfig(seeds=(7,), layers="4", bootstrap=0, permutations=0),
+          progress=False)
     with pytest.raises(ValueError, match="differ in seeds"):
         report([root / "sweep_a", other], tmp_path / "y")
     with pytest.raises(FileNotFoundError, match="results.csv is missing.*not a sweep output"):
         report([tmp_path / "store_c"], tmp_path / "z")
 
 
+@pytest.mark.slow
+def test_a_report_of_results_in_memory_equals_the_report_of_their_folders(sweeps, tmp_path):
+    root, _, results = sweeps
+    report(results, tmp_path / "memory", ReportConfig(note="synthetic stores"))
+    for table in ("table6", "best_layers", "linear_vs_mlp"):
+        for ext in ("md", "csv", "tex"):
+            name = f"tables/{table}.{ext}"
+            assert (tmp_path / "memory" / name).read_bytes() == (root / "out" / name).read_bytes()
+    # The setup lines name the same sweep folders, wherever the results came from.
+    def sweeps_named(folder):
+        lines = (folder / "REPORT.md").read_text().splitlines()
+        shown = [line.split("`")[1] for line in lines if line.startswith("- sweep `")]
+        return [(folder / path).resolve() for path in shown]
+
+    named = [(root / name).resolve() for name in ("sweep_a", "sweep_b")]
+    assert sweeps_named(tmp_path / "memory") == sweeps_named(root / "out") == named
+    assert load_sweep([root / "sweep_a", results[1]]).models == ["A", "B"]
+
+
+def test_plots_draw_into_a_given_axes_and_return_its_figure(sweep_result):
+    from affprobe.figures import new_figure
+
+    fig, (ax,) = new_figure()
+    assert plot_delta_by_layer(sweep_result, ax=ax) is fig
+    assert ax.get_title().endswith("(linear)") and len(ax.lines) == 2  # the model, the zero line
+    expected = 100 * sweep_result.delta.sort_values("layer")["mean"].to_numpy()
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), expected)
+    fig, axes = new_figure(ncols=2)
+    with pytest.raises(ValueError, match="1 panel"):
+        plot_accuracy_by_layer(sweep_result.summary, ax=axes)
+    assert plot_accuracy_by_layer(sweep_result.summary, ax=axes[1]) is fig
+    assert axes[1].get_title() == "planted (linear probe)" and not axes[0].lines
+    full = sweep_result.summary.query("metric == 'accuracy' and condition == 'full'")
+    np.testing.assert_allclose(axes[1].lines[0].get_ydata(),
+                               100 * full.sort_values("layer")["mean"].to_numpy())
+
+
+@pytest.mark.slow
 def test_cli_sweep_and_report(sweeps, tmp_path, capsys):
-    root, _ = sweeps
+    from probing.config import LinearSettings, MLPSettings
+
+    root, _, _ = sweeps
     store = str(root / "store_a")
     out = tmp_path / "cli_sweep"
-    assert (
-        main(
-            [
-                "sweep",
-                "--store",
-                store,
-                "--out",
-                str(out),
-                "--layers",
-                "3:4",
-                "--seeds",
-                "41",
-                "--bootstrap",
-                "50",
-                "--permutations",
-                "50",
-            ]
-        )
-        == 0
-    )
+    argv = ["sweep", "--store", store, "--out", str(out), "--layers", "3:4", "--seeds", "41",
+            "--bootstrap", "50", "--permutations", "50", "--probes", "linear,mlp",
+            "--linear-c", "0.5", "--mlp-hidden", "8", "--mlp-max-epochs", "3",
+            "--mlp-patience", "1"]
+    assert main(argv) == 0
     results = pd.read_csv(out / "results.csv")
     assert sorted(results["layer"].unique()) == [3, 4] and set(results["seed"]) == {41}
-    assert main(["report", "--results", str(out), "--out", str(tmp_path / "cli_report")]) == 0
-    assert (tmp_path / "cli_report" / "REPORT.md").exists()
+    # The flags build the config the Python API takes: the same config gives the same bytes.
+    config = SweepConfig(layers="3:4", seeds=(41,), bootstrap=50, permutations=50,
+                         probes=("linear", "mlp"), linear=LinearSettings(C=0.5),
+                         mlp=MLPSettings(hidden=8, max_epochs=3, n_iter_no_change=1))
+    api = sweep([store], tmp_path / "api", config, progress=False)
+    assert (api.out / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["mlp"]["hidden"] == 8 and run["config"]["linear"]["C"] == 0.5
+    assert run["iterations"]["A/full/mlp"]["max"] <= 3
+    argv = ["report", "--results", str(out), "--out", str(tmp_path / "cli_report"),
+            "--probe", "mlp", "--title", "MLP first"]
+    assert main(argv) == 0
+    lines = (tmp_path / "cli_report" / "REPORT.md").read_text().splitlines()
+    assert lines[0] == "# MLP first" and lines[2].endswith("(accuracy_by_layer.png)")
+    assert "(mlp)" in lines[2]
     capsys.readouterr()
     assert main(["sweep", "--store", store, "--out", str(out), "--layers", "7"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "layer 7 is out of range" in err[0]
     np.testing.assert_array_equal(pd.read_csv(out / "results.csv"), results)  # untouched
-
-
-def test_cli_run_reports_missing_checkpoints_and_bad_controls(tmp_path, capsys):
-    out = str(tmp_path / "run")
-    missing = str(tmp_path / "no-such-checkpoint")
-    assert main(["run", "--model", "tiny", "--checkpoint", missing, "--out", out]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("probe run: error:") and missing in err[0]
-    assert main(["run", "--model", "tiny", "--control", "tiny", "--out", out]) == 2
-    assert "control model must differ" in capsys.readouterr().err

@@ -8,7 +8,9 @@ import pytest
 from scipy import stats as sps
 from sklearn.metrics import f1_score
 
-from affprobe.taxonomy import AFFORDANCE_IDS, PAIRS
+from probing.config import SweepConfig, parse_layers
+from probing.layer_sweep import _load_layers, sweep
+from probing.results import load_sweep
 from probing.stats import (
     control_labels,
     macro_f1,
@@ -16,80 +18,19 @@ from probing.stats import (
     paired_permutation_pvalue,
 )
 from probing.store import open_store, save_store
-from probing.sweep import MLPSettings, SweepConfig, _load_layers, parse_layers, sweep
 from prompts.splits import held_out_phrasings, split_samples
 
-N_STATES, D = 5, 16  # hidden states 0..4
-FAST_MLP = MLPSettings(hidden=32, lr=0.01, max_epochs=20)
 
-
-def make_index(n_images=2, keep=None):
-    """The real sample layout: 34 pairs x 10 phrasings x ``n_images`` images."""
-    rows = []
-    for obj, aff in PAIRS:
-        for k in range(10):
-            if keep is not None and not keep(obj, aff, k):
-                continue
-            for im in range(n_images):
-                rows.append(
-                    dict(
-                        sample_id=f"{obj}/{aff}/{k}/{im}",
-                        instruction_id=f"{obj}/{aff}/{k}",
-                        phrasing=k,
-                        object=obj,
-                        affordance=aff,
-                        affordance_id=AFFORDANCE_IDS[aff],
-                        image_path=f"images/{obj}_{im}.png",
-                        instruction=f"an instruction about {obj} number {k}",
-                    )
-                )
-    return pd.DataFrame(rows)
-
-
-def encode(index, plan, seed):
-    """States ``[N, 5, D]``: unit noise, except at layer ``l`` the label mapped by ``plan[l]``.
-
-    ``plan[l]`` maps affordance names to a code; each code gets a random mean of norm ~6 plus
-    little noise (std 0.05), so the code is linearly decodable at that layer and only there, and
-    samples sharing a code are near-duplicates a probe cannot tell apart.
-    """
-    rng = np.random.default_rng(seed)
-    states = rng.normal(size=(len(index), N_STATES, D)).astype(np.float32)
-    for layer, mapping in plan.items():
-        codes = index["affordance"].map(mapping).to_numpy()
-        means = rng.normal(size=(max(mapping.values()) + 1, D)) * 6 / np.sqrt(D)
-        states[:, layer] = (means[codes] + 0.05 * states[:, layer]).astype(np.float32)
-    return states
-
-
-IDENTITY = {a: AFFORDANCE_IDS[a] for a in AFFORDANCE_IDS}
-#: scoop and support share one code: the probe can only answer the more frequent (scoop).
-MERGED = {**IDENTITY, "support": IDENTITY["scoop"]}
-
-
-def planted_store(path, model="A", full=None, text=None, image=None, **manifest):
-    index = make_index()
-    states = {
-        "full": encode(index, full if full is not None else {1: IDENTITY, 3: IDENTITY}, 1),
-        "instruction_only": encode(
-            index, text if text is not None else {1: IDENTITY, 3: MERGED}, 2
-        ),
-        "image_only": encode(index, image or {}, 3),
-    }
-    info = dict(model=model, prompt_set_hash="p1", image_set_hash="i1", num_layers=N_STATES)
-    return save_store(path, {**info, **manifest}, index, states)
+@pytest.fixture(scope="module")
+def store_a(tmp_path_factory, planted):
+    return planted.store(tmp_path_factory.mktemp("a"))
 
 
 @pytest.fixture(scope="module")
-def store_a(tmp_path_factory):
-    return planted_store(tmp_path_factory.mktemp("a"))
-
-
-@pytest.fixture(scope="module")
-def swept(store_a, tmp_path_factory):
+def swept(store_a, tmp_path_factory, fast_mlp):
     out = tmp_path_factory.mktemp("sweep")
     config = SweepConfig(
-        probes=("linear", "mlp"), seeds=(41, 42), mlp=FAST_MLP, bootstrap=300, permutations=300
+        probes=("linear", "mlp"), seeds=(41, 42), mlp=fast_mlp, bootstrap=300, permutations=300
     )
     return sweep([store_a], out, config, progress=False), store_a
 
@@ -101,6 +42,7 @@ def accuracy(summary, condition, probe="linear"):
     return rows.set_index("layer")["mean"]
 
 
+@pytest.mark.slow
 def test_sweep_finds_exactly_the_planted_layers(swept):
     result, _ = swept
     for probe in ("linear", "mlp"):
@@ -114,6 +56,7 @@ def test_sweep_finds_exactly_the_planted_layers(swept):
         assert image.max() < majority + 0.1
 
 
+@pytest.mark.slow
 def test_delta_sign_and_size_follow_the_planted_difference(swept):
     result, store = swept
     index = store.index
@@ -137,8 +80,8 @@ def support_share(index, seed):
     return np.mean(index["affordance"].to_numpy()[test] == "support")
 
 
-def test_negative_delta_when_instruction_beats_full(tmp_path):
-    store = planted_store(tmp_path / "neg", full={3: MERGED}, text={3: IDENTITY})
+def test_negative_delta_when_instruction_beats_full(tmp_path, planted):
+    store = planted.store(tmp_path / "neg", full={3: planted.MERGED}, text={3: planted.IDENTITY})
     result = sweep(
         [store],
         None,
@@ -150,7 +93,8 @@ def test_negative_delta_when_instruction_beats_full(tmp_path):
     assert row["ci_high"] < 0
 
 
-def test_tables_are_consistent_and_byte_identical(swept, tmp_path):
+@pytest.mark.slow
+def test_tables_are_consistent_and_byte_identical(swept, tmp_path, fast_mlp):
     result, store = swept
     res = result.results
     assert list(res.columns) == ["model", "condition", "layer", "probe", "seed", "metric", "value"]
@@ -166,31 +110,37 @@ def test_tables_are_consistent_and_byte_identical(swept, tmp_path):
         index=["condition", "layer", "probe", "seed"], columns="metric", values="value"
     )
     assert set(n["n_train"]) == {476} and set(n["n_test"]) == {204}  # 7 of 10 phrasings train
-    # summary: mean and sample std over seeds, every seed kept.
+    # summary: mean and sample std over seeds, every seed kept (the tables hold 8 significant
+    # digits, so a mean of rounded values differs from the rounded mean by up to 1e-8).
     acc = res[res.metric == "accuracy"]
     ref = acc.groupby(["condition", "layer", "probe"])["value"].agg(["mean", "std"])
     mine = result.summary[result.summary.metric == "accuracy"].set_index(
         ["condition", "layer", "probe"]
     )
-    np.testing.assert_allclose(mine.loc[ref.index, "mean"], ref["mean"], atol=1e-9)
-    np.testing.assert_allclose(mine.loc[ref.index, "std"], ref["std"], atol=1e-9)
+    np.testing.assert_allclose(mine.loc[ref.index, "mean"], ref["mean"], atol=2e-8)
+    np.testing.assert_allclose(mine.loc[ref.index, "std"], ref["std"], atol=2e-8)
     assert {"seed_41", "seed_42"} <= set(mine.columns)
     # delta = full - instruction_only, per seed.
     wide = acc.pivot_table(index=["probe", "layer", "seed"], columns="condition", values="value")
     d = result.delta.set_index(["probe", "layer"])
     for (probe, layer, seed), row in wide.iterrows():
         assert d.loc[(probe, layer), f"seed_{seed}"] == pytest.approx(
-            row["full"] - row["instruction_only"], abs=1e-9
+            row["full"] - row["instruction_only"], abs=2e-8
         )
     # Same inputs and seeds: byte-identical CSVs.
     config = SweepConfig(
-        probes=("linear", "mlp"), seeds=(41, 42), mlp=FAST_MLP, bootstrap=300, permutations=300
+        probes=("linear", "mlp"), seeds=(41, 42), mlp=fast_mlp, bootstrap=300, permutations=300
     )
     again = sweep([store], tmp_path, config, progress=False)
     for name in ("results.csv", "summary.csv", "delta.csv"):
         assert (again.out / name).read_bytes() == (result.out / name).read_bytes(), name
     run = (result.out / "run.json").read_text()
     assert '"split": "phrase"' in run and '"prompt_set_hash": "p1"' in run
+    # The result in memory is what its folder holds, read back.
+    loaded = load_sweep(result.out)
+    for name in ("results", "summary", "delta"):
+        pd.testing.assert_frame_equal(getattr(loaded, name), getattr(result, name))
+    assert loaded.runs == result.runs and loaded.folders == result.folders
 
 
 def test_seed_changes_the_split(store_a):
@@ -220,8 +170,10 @@ def test_instance_split_holds_out_images(store_a):
     assert sizes["n_train"].iloc[0] == 340 and sizes["n_test"].iloc[0] == 340  # 1 of 2 images
 
 
-def test_two_models_and_control_task(store_a, tmp_path):
-    b = planted_store(tmp_path / "b", model="B", full={2: IDENTITY}, text={2: IDENTITY})
+@pytest.mark.slow
+def test_two_models_and_control_task(store_a, tmp_path, planted):
+    identity = {2: planted.IDENTITY}
+    b = planted.store(tmp_path / "b", model="B", full=identity, text=identity)
     result = sweep(
         [store_a, b],
         None,
@@ -238,14 +190,14 @@ def test_two_models_and_control_task(store_a, tmp_path):
     sel = res.xs("selectivity", level="metric")["value"]
     acc_all = res.xs("accuracy", level="metric")["value"]
     ctrl = res.xs("control_accuracy", level="metric")["value"]
-    np.testing.assert_allclose(sel, acc_all - ctrl, atol=1e-12)
+    np.testing.assert_allclose(sel, acc_all - ctrl, atol=2e-8)  # the tables: 8 digits
     # Phrase split: test instructions are unseen, so their random labels cannot be learned.
     majority = res.xs("chance_majority", level="metric")["value"]
     assert (ctrl <= majority + 0.15).all()
 
 
-def test_control_labels_are_a_fixed_random_relabelling_of_instructions():
-    index = make_index()
+def test_control_labels_are_a_fixed_random_relabelling_of_instructions(planted):
+    index = planted.index()
     y = index["affordance_id"].to_numpy()
     c = control_labels(index, y, seed=41)
     per_instruction = pd.Series(c).groupby(index["instruction_id"]).nunique()
@@ -294,22 +246,22 @@ def test_parse_layers():
         parse_layers("top", 5)
 
 
-def test_mixed_stores_are_refused(store_a, tmp_path):
+def test_mixed_stores_are_refused(store_a, tmp_path, planted):
     config = SweepConfig(seeds=(41,), layers="1")
-    other_prompts = planted_store(tmp_path / "p", model="B", prompt_set_hash="p2")
+    other_prompts = planted.store(tmp_path / "p", model="B", prompt_set_hash="p2")
     with pytest.raises(ValueError, match="different prompt sets"):
         sweep([store_a, other_prompts], None, config, progress=False)
-    other_images = planted_store(tmp_path / "i", model="C", image_set_hash="i2")
+    other_images = planted.store(tmp_path / "i", model="C", image_set_hash="i2")
     with pytest.raises(ValueError, match="different image sets"):
         sweep([store_a, other_images], None, config, progress=False)
-    same_model = planted_store(tmp_path / "m", model="A")
+    same_model = planted.store(tmp_path / "m", model="A")
     with pytest.raises(ValueError, match="both of model 'A'"):
         sweep([store_a, same_model], None, config, progress=False)
 
 
-def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
-    index = make_index()
-    bad = encode(index, {}, 0)
+def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path, planted):
+    index = planted.index()
+    bad = planted.states(index, {}, 0)
     bad[7, 2, 3] = np.nan
     info = dict(model="nan", prompt_set_hash="p1", image_set_hash="i1")
     save_store(tmp_path / "nan", info, index, {"full": bad})
@@ -331,7 +283,7 @@ def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
     assert huge.loc["accuracy", "value"] == pytest.approx(huge.loc["chance_majority", "value"])
     # One huge value among ordinary ones (on a test row, outside the frame's sample) overflows
     # float32 once standardised: refused, by name.
-    bad = encode(index, {}, 0)
+    bad = planted.states(index, {}, 0)
     bad[np.flatnonzero(split_samples(index, 41, "phrase")[1])[0], 2, 3] = 3e38
     save_store(tmp_path / "spike", info, index, {"full": bad})
     with pytest.raises(ValueError, match=r"spike/full.safetensors has states too large .* layer 2"):
@@ -340,8 +292,8 @@ def test_bad_states_layers_and_splits_are_refused(store_a, tmp_path):
         sweep([store_a], None, SweepConfig(layers="9"), progress=False)
     # Keep, for the two support pairs, only the phrasings seed 41 holds out: no training rows.
     held = held_out_phrasings(41)
-    index = make_index(keep=lambda o, a, k: a != "support" or k in held[(o, a)])
-    save_store(tmp_path / "split", info, index, {"full": encode(index, {}, 0)})
+    index = planted.index(keep=lambda o, a, k: a != "support" or k in held[(o, a)])
+    save_store(tmp_path / "split", info, index, {"full": planted.states(index, {}, 0)})
     with pytest.raises(ValueError, match="support.*without training samples"):
         sweep([tmp_path / "split"], None, SweepConfig(seeds=(41,)), progress=False)
 

@@ -1,8 +1,8 @@
 """Reports of one or more sweeps: Fig. 5 plots, Tab. 6, best layers, linear vs MLP, REPORT.md.
 
-``report(results_dirs, out)`` reads the folders ``probing.sweep`` wrote (``results.csv``,
-``summary.csv``, ``delta.csv``, ``run.json``), checks that they can share a report (same split,
-seeds, prompt set and image set; no model twice) and writes into ``out``::
+``report(source, out, config)`` takes a :class:`~probing.results.SweepResult` or the folders
+``probing.layer_sweep`` wrote (checked to share a report: same split, seeds, prompt set and image
+set; no model twice) and writes into ``out``::
 
     REPORT.md                    opens with the plots, then the tables
     accuracy_by_layer.png        Fig. 5 left (linear probe); ..._mlp.png when the MLP ran
@@ -10,103 +10,38 @@ seeds, prompt set and image set; no model twice) and writes into ``out``::
     tables/table6.{md,csv,tex}   last layer: conditions x models, mean +- std, and the Delta row
     tables/best_layers.{md,csv,tex}    argmax of full accuracy and argmax of Delta per model
     tables/linear_vs_mlp.{md,csv,tex}  both probes at the last layer (when the MLP ran)
-    run.json                     this report's inputs and versions
+    run.json                     this report's config, inputs and versions
 
 Markdown and LaTeX tables show percentages; the CSV tables hold the same numbers unformatted.
 
 Example:
-    >>> from probing.report import report
-    >>> report(["runs/sweep"], "runs/report")  # doctest: +SKIP
-    PosixPath('runs/report/REPORT.md')
+    >>> display, numbers = table6(sweep_result)
+    >>> list(display.columns), list(numbers["row"])
+    (['condition', 'planted (L4)'], ['full', 'instruction_only', 'image_only', 'delta'])
+    >>> path = report(sweep_result, scratch / "report", ReportConfig(note="planted signal"))
+    >>> path.name, sorted(p.name for p in (scratch / "report" / "tables").iterdir())[:3]
+    ('REPORT.md', ['best_layers.csv', 'best_layers.md', 'best_layers.tex'])
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from affprobe.io import atomic_path, write_run_info, write_text
+from affprobe.figures import save_figure
+from affprobe.io import write_run_info, write_text
+from affprobe.tables import Table, frame_table
+from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
-from probing.store import CONDITIONS, OPTIONAL_CONDITIONS
+from probing.results import SweepResult, load_sweep
+from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS
 
 DELTA_LABEL = "Delta (full - instruction_only)"
-
-
-@dataclass
-class SweepTables:
-    """The tables of one or more sweep folders, concatenated."""
-
-    results: pd.DataFrame
-    summary: pd.DataFrame
-    delta: pd.DataFrame
-    runs: list[dict[str, Any]] = field(default_factory=list)
-
-    @property
-    def models(self) -> list[str]:
-        return list(dict.fromkeys(self.summary["model"]))
-
-    @property
-    def probes(self) -> list[str]:
-        return list(dict.fromkeys(self.summary["probe"]))
-
-
-@dataclass
-class ReportConfig:
-    """What a report was made from; written to its ``run.json``."""
-
-    results: list[str]
-    probe: str = "linear"
-    note: str | None = None
-
-
-def load_sweeps(dirs: Sequence[str | os.PathLike[str]]) -> SweepTables:
-    """Read and concatenate sweep folders; raise ``ValueError`` if they cannot share a report."""
-    if not dirs:
-        raise ValueError("no results folders given")
-    parts: dict[str, list[pd.DataFrame]] = {"results": [], "summary": [], "delta": []}
-    runs: list[dict[str, Any]] = []
-    owner: dict[str, Path] = {}
-    for d in map(Path, dirs):
-        for name in (*parts, "run"):
-            file = d / (f"{name}.json" if name == "run" else f"{name}.csv")
-            if not file.exists():
-                raise FileNotFoundError(f"{file} is missing: {d} is not a sweep output folder")
-        frames = {name: pd.read_csv(d / f"{name}.csv") for name in parts}
-        for model in frames["summary"]["model"].unique():
-            if model in owner:
-                raise ValueError(f"model {model!r} appears in both {owner[model]} and {d}")
-            owner[model] = d
-        run = json.loads((d / "run.json").read_text(encoding="utf-8"))
-        run["_dir"] = str(d)
-        runs.append(run)
-        for name, frame in frames.items():
-            parts[name].append(frame)
-    first = runs[0]
-    for run in runs[1:]:
-        for key in ("split", "seeds"):
-            if run["config"].get(key) != first["config"].get(key):
-                raise ValueError(
-                    f"{run['_dir']} and {first['_dir']} differ in {key} "
-                    f"({run['config'].get(key)} vs {first['config'].get(key)})"
-                )
-        for key in ("prompt_set_hash", "image_set_hash"):
-            mine = {s.get(key) for s in run.get("stores", [])}
-            theirs = {s.get(key) for s in first.get("stores", [])}
-            if mine != theirs:
-                raise ValueError(f"{run['_dir']} and {first['_dir']} were swept on different {key}")
-    return SweepTables(
-        results=pd.concat(parts["results"], ignore_index=True),
-        summary=pd.concat(parts["summary"], ignore_index=True),
-        delta=pd.concat(parts["delta"], ignore_index=True),
-        runs=runs,
-    )
 
 
 def _pct(mean: float, std: float | None = None) -> str:
@@ -131,7 +66,7 @@ def _accuracy(summary: pd.DataFrame, model: str, probe: str) -> pd.DataFrame:
     return rows
 
 
-def table6(tables: SweepTables, probe: str = "linear") -> tuple[pd.DataFrame, pd.DataFrame]:
+def table6(tables: SweepResult, probe: str = "linear") -> tuple[pd.DataFrame, pd.DataFrame]:
     """Tab. 6: accuracy at each model's last swept layer, conditions x models, and Delta.
 
     Returns ``(display, numbers)``: display cells like ``76.0 ± 1.4`` (percent), numbers in long
@@ -168,7 +103,7 @@ def table6(tables: SweepTables, probe: str = "linear") -> tuple[pd.DataFrame, pd
     return frame.loc[order].reset_index(), numbers_frame
 
 
-def best_layers(tables: SweepTables) -> tuple[pd.DataFrame, pd.DataFrame]:
+def best_layers(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Per model and probe: the layer of maximal full accuracy and of maximal Delta.
 
     Ties go to the lowest layer. Returns ``(display, numbers)``.
@@ -228,7 +163,7 @@ def best_layers(tables: SweepTables) -> tuple[pd.DataFrame, pd.DataFrame]:
     return display, numbers_frame
 
 
-def linear_vs_mlp(tables: SweepTables) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+def linear_vs_mlp(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame] | None:
     """Both probes at the last layer they share, per model and condition; None without MLP."""
     if not {"linear", "mlp"} <= set(tables.probes):
         return None
@@ -273,61 +208,12 @@ def linear_vs_mlp(tables: SweepTables) -> tuple[pd.DataFrame, pd.DataFrame] | No
     return display, numbers_frame
 
 
-def markdown_table(frame: pd.DataFrame) -> str:
-    """A GitHub-flavoured Markdown table of ``frame``'s cells as text."""
-    cells = [[str(c) for c in frame.columns]] + [[str(v) for v in row] for row in frame.to_numpy()]
-    lines = ["| " + " | ".join(row) + " |" for row in cells]
-    lines.insert(1, "|" + "|".join(["---"] * len(frame.columns)) + "|")
-    return "\n".join(lines) + "\n"
+def _write_table(out: Path, name: str, table: Table, numbers: pd.DataFrame) -> None:
+    csv_text = numbers.to_csv(index=False, float_format="%.8g", lineterminator="\n")
+    table.write(out / "tables", name, csv_text=csv_text)
 
 
-def _latex_escape(text: str) -> str:
-    out = str(text)
-    for char, repl in (
-        ("\\", r"\textbackslash{}"),
-        ("&", r"\&"),
-        ("%", r"\%"),
-        ("#", r"\#"),
-        ("_", r"\_"),
-        ("±", r"$\pm$"),
-        ("–", "--"),
-    ):
-        out = out.replace(char, repl)
-    return out
-
-
-def latex_table(frame: pd.DataFrame, caption: str) -> str:
-    """A ``booktabs`` LaTeX table of ``frame``'s cells."""
-    spec = "l" * len(frame.columns)
-    body = [" & ".join(_latex_escape(c) for c in frame.columns) + r" \\"]
-    body += [" & ".join(_latex_escape(v) for v in row) + r" \\" for row in frame.to_numpy()]
-    return "\n".join(
-        [
-            r"\begin{table}[t]",
-            r"\centering",
-            rf"\caption{{{_latex_escape(caption)}}}",
-            rf"\begin{{tabular}}{{{spec}}}",
-            r"\toprule",
-            body[0],
-            r"\midrule",
-            *body[1:],
-            r"\bottomrule",
-            r"\end{tabular}",
-            r"\end{table}",
-            "",
-        ]
-    )
-
-
-def _write_table(out: Path, name: str, display: pd.DataFrame, numbers: pd.DataFrame, caption: str):
-    (out / "tables").mkdir(parents=True, exist_ok=True)
-    write_text(out / "tables" / f"{name}.md", markdown_table(display))
-    write_text(out / "tables" / f"{name}.tex", latex_table(display, caption))
-    with atomic_path(out / "tables" / f"{name}.csv") as tmp:
-        numbers.to_csv(tmp, index=False, float_format="%.8g", lineterminator="\n")
-
-
-def _chance_text(tables: SweepTables, probe: str) -> str:
+def _chance_text(tables: SweepResult, probe: str) -> str:
     s = tables.summary[tables.summary["probe"] == probe]
     uniform = s[s["metric"] == "chance_uniform"]["mean"]
     majority = s[s["metric"] == "chance_majority"]["mean"]
@@ -347,9 +233,9 @@ def _shown(path: str, out: Path) -> str:
         return path
 
 
-def _setup_lines(tables: SweepTables, out: Path) -> list[str]:
+def _setup_lines(tables: SweepResult, out: Path) -> list[str]:
     lines = []
-    for run in tables.runs:
+    for run, folder in zip(tables.runs, tables.folders, strict=True):
         cfg = run["config"]
         seeds = ", ".join(str(s) for s in cfg.get("seeds", []))
         for store in run.get("stores", []):
@@ -357,8 +243,9 @@ def _setup_lines(tables: SweepTables, out: Path) -> list[str]:
                 f"- `{store['model']}`: store `{_shown(store['path'], out)}`, conditions "
                 f"{', '.join(store.get('conditions', []))}"
             )
+        where = "in memory" if folder is None else f"`{_shown(str(folder), out)}`"
         lines.append(
-            f"- sweep `{_shown(run['_dir'], out)}`: split `{cfg.get('split')}`, seeds {seeds}, "
+            f"- sweep {where}: split `{cfg.get('split')}`, seeds {seeds}, "
             f"probes {', '.join(cfg.get('probes', []))}, layers `{cfg.get('layers')}`, "
             f"bootstrap {cfg.get('bootstrap')}, permutations {cfg.get('permutations')}"
         )
@@ -370,58 +257,61 @@ def _setup_lines(tables: SweepTables, out: Path) -> list[str]:
 
 
 def report(
-    results: Sequence[str | os.PathLike[str]] | str | os.PathLike[str],
+    source: SweepResult | str | os.PathLike[str] | Sequence[SweepResult | str | os.PathLike[str]],
     out: str | os.PathLike[str],
-    *,
-    probe: str = "linear",
-    note: str | None = None,
-    title: str = "Affordance probing report",
+    config: ReportConfig | None = None,
     **provenance: Any,
 ) -> Path:
-    """Write plots, tables and ``REPORT.md`` for sweep folder(s) ``results`` into ``out``.
+    """Write plots, tables and ``REPORT.md`` for the sweep(s) ``source`` into ``out``.
 
     Args:
-        results: one or more folders written by ``probing.sweep.sweep``.
+        source: a :class:`~probing.results.SweepResult`, or one or more sweep folders (or
+            results), combined with :func:`~probing.results.load_sweep`.
         out: the report folder (created).
-        probe: the probe of Fig. 5 and Tab. 6 (the paper's: ``linear``).
-        note: a paragraph shown under the plots (e.g. the demo's disclaimer).
-        title: the first heading of REPORT.md.
+        config: the probe of Fig. 5 and Tab. 6, a note under the plots, the title.
         provenance: extra entries for the report's ``run.json``.
 
     Returns:
         The path of ``REPORT.md``.
     """
-    dirs = [results] if isinstance(results, (str, os.PathLike)) else list(results)
-    tables = load_sweeps(dirs)
+    config = (config or ReportConfig()).validate()
+    probe = config.probe
+    tables = load_sweep(source)
     if probe not in tables.probes:
-        raise ValueError(f"no {probe!r} probe in {', '.join(map(str, dirs))}: {tables.probes}")
+        where = ", ".join("in memory" if f is None else str(f) for f in tables.folders)
+        raise ValueError(f"no {probe!r} probe in {where}: {tables.probes}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     models = tables.models
     figures = []
     for p in [probe] + [q for q in tables.probes if q != probe]:
         suffix = "" if p == probe else f"_{p}"
-        plot_accuracy_by_layer(tables.summary, out / f"accuracy_by_layer{suffix}.png", p, models)
-        figures.append((f"accuracy_by_layer{suffix}.png", f"Fig. 5 left: accuracy by layer ({p})"))
+        name = f"accuracy_by_layer{suffix}.png"
+        save_figure(plot_accuracy_by_layer(tables.summary, p, models), out / name)
+        figures.append((name, f"Fig. 5 left: accuracy by layer ({p})"))
         if not tables.delta[tables.delta["probe"] == p].empty:
-            plot_delta_by_layer(tables.delta, out / f"delta_by_layer{suffix}.png", p, models)
-            figures.append((f"delta_by_layer{suffix}.png", f"Fig. 5 right: Delta by layer ({p})"))
+            name = f"delta_by_layer{suffix}.png"
+            save_figure(plot_delta_by_layer(tables.delta, p, models), out / name)
+            figures.append((name, f"Fig. 5 right: Delta by layer ({p})"))
 
     chance = _chance_text(tables, probe)
     t6, t6_numbers = table6(tables, probe)
     caption6 = f"Last-layer {probe}-probe accuracy (%, mean ± std over seeds). {chance}"
-    _write_table(out, "table6", t6, t6_numbers, caption6)
+    t6_table = frame_table(t6, caption6)
+    _write_table(out, "table6", t6_table, t6_numbers)
     best, best_numbers = best_layers(tables)
-    _write_table(out, "best_layers", best, best_numbers, "Best layers (accuracy %, Delta points)")
+    best_table = frame_table(best, "Best layers (accuracy %, Delta points)")
+    _write_table(out, "best_layers", best_table, best_numbers)
     versus = linear_vs_mlp(tables)
     if versus is not None:
-        _write_table(out, "linear_vs_mlp", *versus, "Linear vs MLP probe at the last layer (%)")
+        versus_table = frame_table(versus[0], "Linear vs MLP probe at the last layer (%)")
+        _write_table(out, "linear_vs_mlp", versus_table, versus[1])
 
-    md = [f"# {title}", ""]
+    md = [f"# {config.title}", ""]
     md += [f"![{alt}]({name})" for name, alt in figures[:2]]
     md.append("")
-    if note:
-        md += [f"> {note}", ""]
+    if config.note:
+        md += [f"> {config.note}", ""]
     md += [
         "Left: test accuracy of the probe at every layer for each input condition (mean over "
         "seeds, band ±1 std; grey lines: chance). Right: the visual contribution Delta(l) = "
@@ -430,17 +320,17 @@ def report(
         "",
         "## Table 6: last layer",
         "",
-        markdown_table(t6),
+        t6_table.markdown(),
         caption6,
         "",
         "## Best layers",
         "",
-        markdown_table(best),
+        best_table.markdown(),
         "Delta in accuracy points with its 95% interval and paired permutation p-value.",
         "",
     ]
     if versus is not None:
-        md += ["## Linear vs MLP", "", markdown_table(versus[0])]
+        md += ["## Linear vs MLP", "", versus_table.markdown()]
     if len(figures) > 2:
         md += ["## More plots", ""] + [f"![{alt}]({name})" for name, alt in figures[2:]] + [""]
     md += ["## Setup", "", *_setup_lines(tables, out), ""]
@@ -450,7 +340,6 @@ def report(
         "",
     ]
     write_text(out / "REPORT.md", "\n".join(md))
-    write_run_info(
-        out, ReportConfig(results=[str(d) for d in dirs], probe=probe, note=note), **provenance
-    )
+    folders = [None if f is None else str(f) for f in tables.folders]
+    write_run_info(out, config, results=folders, **provenance)
     return out / "REPORT.md"

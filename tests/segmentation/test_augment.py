@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from affprobe.umd import Intrinsics
-from segmentation.augment import AugmentConfig, augment, crop_matrix, similarity, warp
+from segmentation.augment import augment, crop_matrix, similarity, warp
+from segmentation.config import AugmentConfig
 from segmentation.normals import angular_error_deg, normals_from_depth
 
 K = Intrinsics(200.0, 200.0, 79.5, 59.5)

@@ -6,35 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from affprobe.synth import render_dataset
 from affprobe.umd import UMDDataset, write_frame_files
-from segmentation.data import DataConfig, UMDSegmentationDataset, split_frames
+from segmentation.config import DataConfig
+from segmentation.data import UMDSegmentationDataset, split_frames
 from segmentation.losses import class_weights
 from segmentation.normals import normals_from_depth
 
-#: Five categories whose parts cover all seven affordances.
-CATEGORIES = ["knife", "spoon", "hammer", "turner", "cup"]
 
-
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("AFFPROBE_CACHE", str(tmp_path_factory.mktemp("cache")))
-        root = render_dataset(
-            tmp_path_factory.mktemp("synth") / "umd",
-            instances_per_category=2,
-            frames_per_instance=4,
-            height=96,
-            width=128,
-            progress=False,
-            categories=CATEGORIES,
-        )
-        yield root
-
-
-@pytest.fixture(autouse=True)
-def private_cache(tmp_path, monkeypatch):
+@pytest.fixture
+def synth(scenes, tmp_path, monkeypatch):
+    """The scenes, with a cache of this test's own (so cache files can be checked)."""
     monkeypatch.setenv("AFFPROBE_CACHE", str(tmp_path / "cache"))
+    return scenes
 
 
 def test_carve_out_is_seeded_disjoint_and_30_percent(synth):

@@ -8,62 +8,14 @@ import os
 import socket
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from affprobe.synth import render_dataset
-from segmentation.train import TrainConfig, load_run, save_weights, train
-
-CATEGORIES = ["knife", "spoon", "hammer", "turner", "cup"]  # all seven affordances
-SMALL = dict(
-    detail_channels=(16, 32, 32, 48),
-    proj_channels=16,
-    fusion_channels=48,
-    decoder_channels=(48, 32, 32, 16),
-    normal_hidden=8,
-)
-
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    """A synthetic UMD set (35 train / 15 val frames) and a private cache for the module."""
-    cache = tmp_path_factory.mktemp("cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("AFFPROBE_CACHE", str(cache))
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # the machine's 2 cores are shared: 1 thread is faster here
-        root = render_dataset(
-            tmp_path_factory.mktemp("synth") / "umd",
-            instances_per_category=2,
-            frames_per_instance=10,
-            height=96,
-            width=128,
-            progress=False,
-            categories=CATEGORIES,
-        )
-        yield {"root": root, "cache": cache}
-        torch.set_num_threads(threads)
-
-
-def config(env, out: Path, **overrides) -> TrainConfig:
-    base = dict(
-        data=str(env["root"]),
-        out=str(out),
-        backbone="tiny",
-        crop=84,
-        size=84,
-        batch_size=2,
-        num_workers=0,
-        augment=False,
-        lr=5e-3,
-        warmup_epochs=0.5,
-        **SMALL,
-    )
-    return TrainConfig(**{**base, **overrides})
+from segmentation.checkpoint import load_run, save_weights
+from segmentation.trainer import train
 
 
 def metrics(run: Path) -> list[dict[str, float]]:
@@ -71,9 +23,10 @@ def metrics(run: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
-def test_segmentation_learns_on_synthetic_scenes(env, tmp_path):
-    """Segmentation only, 8 epochs at 84 px (about 20 s): loss falls, val IoU rises."""
-    run = train(config(env, tmp_path / "seg", epochs=8, no_normals=True), progress=False)
+@pytest.mark.slow
+def test_segmentation_learns_on_synthetic_scenes(train_config, tmp_path):
+    """Segmentation only, 8 epochs at 84 px: loss falls, val IoU rises."""
+    run = train(train_config(tmp_path / "seg", epochs=8, no_normals=True), progress=False)
     rows = metrics(run)
     assert len(rows) == 8
     assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
@@ -81,8 +34,9 @@ def test_segmentation_learns_on_synthetic_scenes(env, tmp_path):
     assert best_late > 0.08 and best_late > 4 * rows[0]["val_miou"]
 
 
-def test_multitask_run_layout_and_exact_resume(env, tmp_path):
-    straight = train(config(env, tmp_path / "straight", epochs=3), progress=False)
+@pytest.mark.slow
+def test_multitask_run_layout_and_exact_resume(train_config, tmp_path):
+    straight = train(train_config(tmp_path / "straight", epochs=3), progress=False)
     rows = metrics(straight)
     assert [r["epoch"] for r in rows] == [1, 2, 3]
     assert rows[-1]["train_loss"] < 0.7 * rows[0]["train_loss"]
@@ -108,13 +62,13 @@ def test_multitask_run_layout_and_exact_resume(env, tmp_path):
     torch.load(straight / "last_state.pt", weights_only=True)
 
     resumed_dir = tmp_path / "resumed"
-    train(config(env, resumed_dir, epochs=3), progress=False, stop_after=1)
+    train(train_config(resumed_dir, epochs=3), progress=False, stop_after=1)
     assert len(metrics(resumed_dir)) == 1
     with pytest.raises(FileExistsError, match="--resume"):
-        train(config(env, resumed_dir, epochs=3), progress=False)
+        train(train_config(resumed_dir, epochs=3), progress=False)
     with pytest.raises(ValueError, match="lr 0.005 -> 0.001"):
-        train(config(env, resumed_dir, epochs=3, lr=1e-3, resume=True), progress=False)
-    train(config(env, resumed_dir, epochs=3, resume=True), progress=False)
+        train(train_config(resumed_dir, epochs=3, lr=1e-3, resume=True), progress=False)
+    train(train_config(resumed_dir, epochs=3, resume=True), progress=False)
     a, b = load_file(straight / "last.safetensors"), load_file(resumed_dir / "last.safetensors")
     assert a.keys() == b.keys()
     for key in a:
@@ -124,7 +78,7 @@ def test_multitask_run_layout_and_exact_resume(env, tmp_path):
     )
 
     model, loaded = load_run(straight)
-    assert loaded == config(env, tmp_path / "straight", epochs=3)
+    assert loaded == train_config(tmp_path / "straight", epochs=3)
     assert not model.training
     images = torch.rand(1, 3, 84, 84)
     out = model(images)
@@ -140,7 +94,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_torchrun_ddp_two_cpu_processes(env, tmp_path):
+@pytest.mark.slow
+def test_torchrun_ddp_two_cpu_processes(training_scenes, seg_cache, tmp_path):
     out = tmp_path / "ddp"
     command = [
         sys.executable,
@@ -158,7 +113,7 @@ def test_torchrun_ddp_two_cpu_processes(env, tmp_path):
         "segmentation.cli",
         "train",
         "--data",
-        str(env["root"]),
+        str(training_scenes),
         "--out",
         str(out),
         "--backbone",
@@ -177,7 +132,7 @@ def test_torchrun_ddp_two_cpu_processes(env, tmp_path):
         "0",
         "--no-progress",
     ]
-    environment = {**os.environ, "AFFPROBE_CACHE": str(env["cache"]), "OMP_NUM_THREADS": "1"}
+    environment = {**os.environ, "AFFPROBE_CACHE": str(seg_cache), "OMP_NUM_THREADS": "1"}
     result = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.count("trained parameters:") == 1  # only rank 0 reports and writes
@@ -196,38 +151,3 @@ def test_torchrun_ddp_two_cpu_processes(env, tmp_path):
         "metrics.csv",
         "run.json",
     ]
-
-
-def test_cli_train_reports_bad_input_in_one_line(env, tmp_path, capsys):
-    from segmentation.cli import main
-
-    base = [
-        "train",
-        "--data",
-        str(env["root"]),
-        "--out",
-        str(tmp_path / "r"),
-        "--crop",
-        "84",
-        "--num-workers",
-        "0",
-        "--no-progress",
-    ]
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("AFFPROBE_CACHE", str(env["cache"]))
-        assert main([*base, "--backbone", "tiny", "--size", "80"]) == 2
-        assert "not divisible by the backbone patch size 14" in capsys.readouterr().err
-        assert main([*base, "--backbone", str(tmp_path / "missing"), "--size", "84"]) == 2
-        err = capsys.readouterr().err
-        assert str(tmp_path / "missing") in err and err.count("\n") == 1
-        assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 2
-        assert "nothing to resume" in capsys.readouterr().err
-
-
-def test_config_round_trips_through_run_json(env, tmp_path):
-    from segmentation.train import config_from_dict
-
-    c = replace(config(env, tmp_path), taps=(1, 4, 7, 10), intrinsics=(1.0, 2.0, 3.0, 4.0))
-    from affprobe.io import to_jsonable
-
-    assert config_from_dict(json.loads(json.dumps(to_jsonable(c)))) == c

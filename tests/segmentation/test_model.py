@@ -7,25 +7,8 @@ import torch
 
 from affprobe.checkpoints import CheckpointNotFoundError
 from segmentation.backbone import FrozenDinov2, load_backbone, random_backbone, tiny_backbone_dir
-from segmentation.model import (
-    AffordanceDecoderModel,
-    ModelConfig,
-    build_model,
-    trained_parameter_count,
-)
-
-SMALL = dict(
-    detail_channels=(8, 16, 16, 16),
-    proj_channels=8,
-    fusion_channels=16,
-    decoder_channels=(16, 16, 8, 8),
-    normal_hidden=8,
-)
-
-
-@pytest.fixture(autouse=True)
-def private_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("AFFPROBE_CACHE", str(tmp_path_factory.getbasetemp() / "affprobe-cache"))
+from segmentation.config import ModelConfig
+from segmentation.model import AffordanceDecoderModel, build_model, trained_parameter_count
 
 
 def test_taps_are_block_outputs_without_cls_and_registers():
@@ -51,8 +34,8 @@ def test_taps_are_block_outputs_without_cls_and_registers():
     torch.testing.assert_close(taps[0][:, :, 1, 3], captured[2][:, 5 + 8], rtol=0, atol=0)
 
 
-def test_backbone_frozen_in_eval_and_without_graph():
-    model = build_model(ModelConfig(backbone="tiny", **SMALL))
+def test_backbone_frozen_in_eval_and_without_graph(narrow):
+    model = build_model(ModelConfig(**narrow))
     model.train()
     assert not model.backbone.training and model.detail.training
     assert not any(p.requires_grad for p in model.backbone.parameters())
@@ -64,19 +47,19 @@ def test_backbone_frozen_in_eval_and_without_graph():
     assert all(p.grad is not None for p in model.decoder.parameters())
 
 
-def test_forward_contract_and_unit_normals():
-    model = build_model(ModelConfig(backbone="tiny", **SMALL)).eval()
+def test_forward_contract_and_unit_normals(narrow):
+    model = build_model(ModelConfig(**narrow)).eval()
     out = model(torch.rand(2, 3, 42, 56))
     assert out["logits"].shape == (2, 7, 42, 56) and out["logits"].dtype == torch.float32
     assert out["normals"].shape == (2, 3, 42, 56)
     torch.testing.assert_close(out["normals"].norm(dim=1), torch.ones(2, 42, 56))
-    seg_only = build_model(ModelConfig(backbone="tiny", no_normals=True, **SMALL))
+    seg_only = build_model(ModelConfig(**narrow, no_normals=True))
     assert seg_only(torch.rand(1, 3, 28, 28))["normals"] is None
     assert trained_parameter_count(seg_only) < trained_parameter_count(model)
 
 
-def test_bad_sizes_and_missing_backbone_give_clear_errors(tmp_path):
-    model = build_model(ModelConfig(backbone="tiny", **SMALL))
+def test_bad_sizes_and_missing_backbone_give_clear_errors(narrow, tmp_path):
+    model = build_model(ModelConfig(**narrow))
     with pytest.raises(ValueError, match="not divisible by the backbone patch size 14"):
         model(torch.rand(1, 3, 50, 56))
     with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):

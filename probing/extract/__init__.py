@@ -1,0 +1,21 @@
+"""Extraction: the pooled state of every layer for every sample and condition, into a store.
+
+The data flow, one module each:
+
+* :mod:`probing.samples` assembles the protocol (instructions x images x conditions) and the
+  unique model inputs it needs: one per image for ``image_only``, one per instruction for
+  ``instruction_only``, one per sample for ``full`` and ``mismatched``;
+* :mod:`~probing.extract.inputs` renders and tokenizes those inputs as the processor does, split
+  into the image prefix and a text suffix with their 3-D (M-RoPE) positions;
+* :mod:`~probing.extract.plan` groups them into units of work (one image with all its suffixes,
+  or one batch of text), each written to a chunk file, and checks what the store folder already
+  holds (resume, compatibility);
+* :mod:`~probing.extract.engine` runs the model: vision once per image, the KV cache of its
+  prefix once, the suffixes batched on it, hooks keeping one pooled slice per layer;
+* :mod:`~probing.extract.orchestrator` (:func:`extract_store`) ties them together, under
+  ``torchrun`` too, and assembles the store (:mod:`probing.store`) from the chunks.
+"""
+
+from probing.extract.orchestrator import extract_store
+
+__all__ = ["extract_store"]

@@ -1,0 +1,268 @@
+"""The plan of an extraction: units of work, their chunk files, resume, and what a folder may hold.
+
+Unique inputs are grouped into units (:func:`plan_units`): one per image (its text suffixes in
+length-sorted batches) and length-sorted batches of text-only inputs. The plan does not depend on
+the number of ``torchrun`` ranks, which split the units between them. Each unit is written to its
+own chunk file in ``OUT/.partial/`` as soon as it is done, so memory does not grow with the number
+of samples and a killed run resumes where it stopped; :func:`assemble` then streams the final
+``<condition>.safetensors`` files from the chunks. :func:`check_existing` and
+:func:`prepare_partial` refuse a folder holding a store or a partial run that differs from this
+one (:data:`COMPATIBILITY_KEYS`).
+
+Example:
+    >>> from probing.samples import InputKey
+    >>> mug = "mug.grasp.0"
+    >>> keys = [InputKey("a.png", mug), InputKey("a.png", ""), InputKey("", mug)]
+    >>> lengths = {keys[0]: 12, keys[1]: 3, keys[2]: 10}
+    >>> for unit in plan_units(keys, lengths, batch_size=8):
+    ...     print(unit.uid, unit.image, [[k.instruction for k in b] for b in unit.batches])
+    image-00000 a.png [['', 'mug.grasp.0']]
+    text-00000 None [['mug.grasp.0']]
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from affprobe.io import library_versions, sha256_json, write_json
+from probing.extract.inputs import Inputs
+from probing.models import LoadedModel
+from probing.samples import (
+    InputKey,
+    Sample,
+    SampleProtocol,
+    input_key,
+    mismatch_map,
+    render_templates,
+)
+from probing.store import memmap_states, read_metadata, write_states
+
+LAYER_CONVENTION = (
+    "hidden_states: 0 = token embeddings (image features scattered in), "
+    "i = output of decoder layer i (1-based), L = final norm of the last layer's output"
+)
+MISMATCH_RULE = (
+    "each category is shown the image in the same slot of the category it maps to: the "
+    "derangement sharing the fewest affordances (probing.samples.mismatch_map)"
+)
+PARTIAL_DIR = ".partial"
+PLAN_FILE = "plan.json"
+#: Manifest entries that must agree for a run to add to, or resume into, an existing store.
+COMPATIBILITY_KEYS: tuple[str, ...] = (
+    "config_hash",
+    "weights_fingerprint",
+    "prompt_set_hash",
+    "image_set_hash",
+    "pooling",
+    "dtype",
+    "num_layers",
+    "hidden_size",
+    "layer_convention",
+)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One unit of work: an image with all its suffixes (in batches), or one text batch."""
+
+    uid: str
+    image: str | None
+    batches: tuple[tuple[InputKey, ...], ...]
+
+    @property
+    def size(self) -> int:
+        return sum(len(b) for b in self.batches)
+
+
+def _chunked(keys: Sequence[InputKey], size: int) -> tuple[tuple[InputKey, ...], ...]:
+    return tuple(tuple(keys[i : i + size]) for i in range(0, len(keys), size))
+
+
+def plan_units(
+    keys: Sequence[InputKey], lengths: Mapping[InputKey, int], batch_size: int
+) -> list[Unit]:
+    """Group unique inputs into units: one per image (its suffixes in length-sorted batches),
+    and length-sorted batches of text-only inputs. Independent of the number of ranks."""
+    order = {k: i for i, k in enumerate(keys)}
+    by_image: dict[str, list[InputKey]] = {}
+    for k in keys:
+        if k.image:
+            by_image.setdefault(k.image, []).append(k)
+    units = []
+    for i, (image, group) in enumerate(by_image.items()):
+        group = sorted(group, key=lambda k: (lengths[k], order[k]))
+        units.append(Unit(f"image-{i:05d}", image, _chunked(group, batch_size)))
+    texts = sorted((k for k in keys if not k.image), key=lambda k: (lengths[k], order[k]))
+    for j, batch in enumerate(_chunked(texts, batch_size)):
+        units.append(Unit(f"text-{j:05d}", None, (batch,)))
+    return units
+
+
+def plan_inputs(inputs: Inputs, keys: Sequence[InputKey], batch_size: int) -> list[Unit]:
+    """The units computing every input of ``keys`` once, batched by token length."""
+    text_keys = [k for k in keys if not k.image]
+    image_keys = [k for k in keys if k.image]
+    text_lengths = [len(ids) for ids in inputs.text_ids(text_keys)]
+    lengths = dict(zip(text_keys, text_lengths, strict=True))
+    lengths.update(zip(image_keys, inputs.suffix_lengths(image_keys), strict=True))
+    return plan_units(keys, lengths, batch_size)
+
+
+def store_dtype(model_dtype: Any) -> str:
+    """Float32, or float16 for a float16 model: never a silent downcast (numpy lacks bfloat16)."""
+    import torch
+
+    return "float16" if model_dtype == torch.float16 else "float32"
+
+
+def store_manifest(loaded: LoadedModel, protocol: SampleProtocol, pool: str) -> dict[str, Any]:
+    """The store's manifest (``created`` is filled when the store is complete)."""
+    from affprobe.umd import image_set_hash
+    from prompts import prompt_set_hash
+
+    categories = sorted({s.instruction.object for s in protocol.samples})
+    return {
+        "model": loaded.name,
+        "model_path": str(loaded.path),
+        "processor_path": str(loaded.processor_path),
+        "config_hash": loaded.config_hash,
+        "weights_fingerprint": loaded.weights_fingerprint,
+        "versions": library_versions(),
+        "prompt_set_hash": prompt_set_hash(protocol.instructions),
+        "image_set_hash": image_set_hash(protocol.image_paths),
+        "conditions": list(protocol.conditions),
+        "pooling": pool,
+        "layer_convention": LAYER_CONVENTION,
+        "num_layers": loaded.num_layers,
+        "hidden_size": loaded.hidden_size,
+        "dtype": store_dtype(loaded.dtype),
+        "model_dtype": str(loaded.dtype).removeprefix("torch."),
+        "num_samples": len(protocol.samples),
+        "instruction_transform": "lower-cased",
+        "mismatch": {
+            "rule": MISMATCH_RULE,
+            "categories": mismatch_map(categories) if len(categories) > 1 else {},
+        },
+        "templates": render_templates(loaded.processor, protocol.conditions),
+        "created": "",
+    }
+
+
+def plan_record(
+    manifest: Mapping[str, Any], conditions: Sequence[str], batch_size: int, units: Sequence[Unit]
+) -> dict[str, Any]:
+    """What ``OUT/.partial/plan.json`` records: a resumed run must match it exactly."""
+    return {
+        "manifest": {k: manifest[k] for k in ("model", *COMPATIBILITY_KEYS, "templates")},
+        "conditions": list(conditions),
+        "batch_size": batch_size,
+        "versions": {k: manifest["versions"].get(k) for k in ("torch", "transformers")},
+        "plan_hash": sha256_json([(u.uid, u.image, u.batches) for u in units]),
+    }
+
+
+def _differences(old: Mapping[str, Any], new: Mapping[str, Any], keys: Sequence[str]) -> list[str]:
+    out = []
+    for key in keys:
+        if old.get(key) != new.get(key):
+            out.append(f"{key}: {old.get(key)!r} there, {new.get(key)!r} in this run")
+    old_t, new_t = old.get("templates", {}), new.get("templates", {})
+    for c in sorted(set(old_t) & set(new_t)):
+        if old_t[c] != new_t[c]:
+            out.append(f"templates[{c}]: {old_t[c]!r} there, {new_t[c]!r} in this run")
+    return out
+
+
+def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
+    """Conditions already complete in ``out``; raises if ``out`` holds something incompatible."""
+    if not out.exists():
+        return []
+    if not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder")
+    manifest_file = out / "manifest.json"
+    plan_file = out / PARTIAL_DIR / PLAN_FILE
+    if not manifest_file.exists() and not plan_file.exists():
+        if any(out.iterdir()):
+            raise FileExistsError(
+                f"{out} is not empty and holds no activation store; choose a new or empty --out"
+            )
+        return []
+    for file in (manifest_file, plan_file):
+        if not file.exists():
+            continue
+        record = json.loads(file.read_text(encoding="utf-8"))
+        record = record.get("manifest", record)
+        diffs = _differences(record, manifest, COMPATIBILITY_KEYS)
+        if diffs:
+            what = "a store" if file == manifest_file else "a partial run"
+            model = record.get("model")
+            raise ValueError(
+                f"{out} holds {what} of model {model!r} that differs from this run "
+                f"(model {manifest['model']!r}): "
+                + "; ".join(diffs)
+                + ". Choose another --out, or delete the folder."
+            )
+    if not manifest_file.exists():
+        return []
+    existing = json.loads(manifest_file.read_text(encoding="utf-8"))
+    return [c for c in existing.get("conditions", []) if (out / f"{c}.safetensors").exists()]
+
+
+def prepare_partial(partial: Path, plan: Mapping[str, Any], resume: bool) -> None:
+    """Make ``partial`` hold chunks of exactly this ``plan`` (keeping them when resuming)."""
+    plan_file = partial / PLAN_FILE
+    if plan_file.exists() and resume:
+        old = json.loads(plan_file.read_text(encoding="utf-8"))
+        diffs = _differences(old, plan, ("conditions", "batch_size", "plan_hash", "versions"))
+        if diffs:
+            raise ValueError(
+                f"{partial.parent} holds a partial run with other settings: "
+                + "; ".join(diffs)
+                + ". Rerun with the same settings to resume it, or pass --no-resume to discard it."
+            )
+        for stale in [*partial.glob(".*.tmp"), *partial.parent.glob(".*.tmp")]:
+            stale.unlink()  # temporary files of a killed run (atomic writes never finished)
+        return
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    write_json(plan_file, plan)
+
+
+def chunk_path(partial: Path, unit: Unit) -> Path:
+    """The chunk file of ``unit`` in the partial folder."""
+    return partial / f"{unit.uid}.safetensors"
+
+
+def assemble(
+    out: Path,
+    partial: Path,
+    units: Sequence[Unit],
+    samples: Sequence[Sample],
+    conditions: Sequence[str],
+    shape: tuple[int, int],
+    dtype: str,
+) -> None:
+    """Stream each condition's ``[N, L+1, d]`` file together from the chunks, in index order."""
+    arrays: dict[str, np.ndarray] = {}
+    where: dict[InputKey, tuple[str, int]] = {}
+    for unit in units:
+        path = chunk_path(partial, unit)
+        arrays[unit.uid] = memmap_states(path)
+        for row, key in enumerate(json.loads(read_metadata(path)["keys"])):
+            where[InputKey(*key)] = (unit.uid, row)
+    for condition in conditions:
+
+        def rows(condition: str = condition) -> Iterator[np.ndarray]:
+            for sample in samples:
+                uid, row = where[input_key(sample, condition)]
+                yield arrays[uid][row : row + 1]
+
+        write_states(out / f"{condition}.safetensors", rows(), (len(samples), *shape), dtype)

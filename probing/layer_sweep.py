@@ -1,0 +1,343 @@
+"""The layer sweep: probes for every (model, condition, layer, probe, seed), and Delta (Eq. 5).
+
+``sweep(stores, out, config)`` reads activation stores (one per model, all built from the same
+prompt set and image set), splits the samples once per seed (:mod:`prompts.splits`; the seed also
+seeds the MLP), trains all layers and seeds of a condition as one batched computation
+(:mod:`probing.probes`), and returns a :class:`~probing.results.SweepResult`, written into ``out``
+as ``results.csv``, ``summary.csv``, ``delta.csv`` and ``run.json`` (:mod:`probing.results`).
+
+Example:
+    >>> config = SweepConfig(layers="1:3", seeds=(41,), bootstrap=100, permutations=100)
+    >>> result = sweep([planted_store], None, config, progress=False)
+    >>> acc = result.summary.query("metric == 'accuracy' and condition == 'full'")
+    >>> (acc.set_index("layer")["mean"] > 0.9).to_dict()     # the signal is planted at layer 1
+    {1: True, 2: False, 3: False}
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from affprobe.device import default_threads, resolve_device, torch_threads
+from affprobe.io import run_info
+from probing.config import SweepConfig, parse_layers
+from probing.results import (
+    DELTA_CONDITIONS,
+    RESULT_COLUMNS,
+    SweepResult,
+    as_written,
+    delta_frame,
+    delta_rows,
+    summarise,
+)
+from probing.samples import ordered_conditions
+from probing.stats import control_labels, macro_f1, majority_chance
+from probing.store import SAMPLE_SET_KEYS, Store, memmap_states, open_store
+from prompts.splits import SPLIT_KINDS
+
+
+def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
+    """Open stores and check that they can be swept together.
+
+    One store per model; all must come from the same prompt set and image set (manifest
+    ``prompt_set_hash``, ``image_set_hash``) and list the same samples in the same order.
+    """
+    if not paths:
+        raise ValueError("no stores given")
+    stores = [p if isinstance(p, Store) else open_store(p) for p in paths]
+    first = stores[0]
+    seen: dict[str, Path] = {}
+    for store in stores:
+        if store.model in seen:
+            raise ValueError(
+                f"stores {seen[store.model]} and {store.path} are both of model {store.model!r}; "
+                "a sweep takes one store per model"
+            )
+        seen[store.model] = store.path
+        for key in SAMPLE_SET_KEYS:
+            if store.manifest.get(key) != first.manifest.get(key):
+                what = key.removesuffix("_hash").replace("_", " ")
+                raise ValueError(
+                    f"stores {first.path} and {store.path} were built from different {what}s "
+                    f"({key} {first.manifest.get(key)!r} vs {store.manifest.get(key)!r}); "
+                    "extract both with the same prompts and images"
+                )
+        for column in ("sample_id", "affordance_id"):
+            if not np.array_equal(store.index[column].to_numpy(), first.index[column].to_numpy()):
+                raise ValueError(
+                    f"stores {first.path} and {store.path} list different samples "
+                    f"(index column {column!r} differs)"
+                )
+        if not store.conditions:
+            raise ValueError(f"store {store.path} has no condition files")
+    return stores
+
+
+def _states_file(store: Store, condition: str) -> Path:
+    return store.path / f"{condition}.safetensors"
+
+
+def _num_states(store: Store, condition: str) -> int:
+    """``L + 1`` from the states file's header (no data read)."""
+    return int(memmap_states(_states_file(store, condition)).shape[1])
+
+
+def _load_layers(store: Store, condition: str, layers: Sequence[int]):
+    """``[L, N, d]`` torch tensor of the chosen layers: a memory-mapped view of the states file
+    (consecutive layers: nothing is read before the fits need it) or a copy of the chosen ones.
+
+    NaN and inf are refused by the fits (``probing.probes.NonFiniteStates``, turned into a
+    message naming the file, layer and sample by ``_bad_states``), in the pass they make anyway.
+    """
+    import torch
+
+    states = memmap_states(_states_file(store, condition), mode="c")
+    if states.shape[0] != len(store.index):
+        raise ValueError(
+            f"{store.path}/{condition}.safetensors has {states.shape[0]} rows; "
+            f"the index has {len(store.index)}"
+        )
+    X = torch.from_numpy(states).permute(1, 0, 2)  # [L + 1, N, d], a view
+    if list(layers) == list(range(layers[0], layers[-1] + 1)):
+        return X[layers[0] : layers[-1] + 1]
+    return X[list(layers)]
+
+
+def _bad_states(store: Store, condition: str, layer: int) -> ValueError:
+    """The error for a layer whose states a fit refused: where the first NaN or inf is."""
+    column = memmap_states(_states_file(store, condition))[:, layer]
+    where = f"{store.path}/{condition}.safetensors"
+    bad = np.flatnonzero(~np.isfinite(column).all(1))
+    if len(bad) == 0:
+        return ValueError(f"{where} has states too large to standardise at layer {layer}")
+    return ValueError(
+        f"{where} has NaN or infinite states (first at layer {layer}, "
+        f"sample {store.index['sample_id'].iloc[bad[0]]!r}); re-extract this store"
+    )
+
+
+@contextlib.contextmanager
+def _refusing_bad_states(store: Store, condition: str, layers: Sequence[int]) -> Iterator[None]:
+    """Turn a fit's ``NonFiniteStates`` into ``_bad_states``'s error (``layers``: the layer
+    ids of the states being fitted)."""
+    from probing.probes import NonFiniteStates
+
+    try:
+        yield
+    except NonFiniteStates as error:
+        raise _bad_states(store, condition, layers[error.layer]) from None
+
+
+def make_splits(
+    index: pd.DataFrame, seeds: Sequence[int], kind: str, classes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``train, test`` masks ``[S, N]`` from ``prompts.splits.split_samples``, one row per seed.
+
+    Raises ``ValueError`` if a seed's split leaves a class without training or any test samples.
+    """
+    from prompts.splits import split_samples
+
+    if kind not in SPLIT_KINDS:
+        raise ValueError(f"unknown split {kind!r}; expected one of {', '.join(SPLIT_KINDS)}")
+    labels = index["affordance_id"].to_numpy()
+    trains, tests = [], []
+    for seed in seeds:
+        train, test = split_samples(index, seed, kind)
+        train, test = np.asarray(train, dtype=bool), np.asarray(test, dtype=bool)
+        missing = sorted(set(classes) - set(labels[train]))
+        if missing:
+            raise ValueError(
+                f"the {kind!r} split with seed {seed} leaves class id(s) {missing} "
+                "without training samples"
+            )
+        if not test.any():
+            raise ValueError(f"the {kind!r} split with seed {seed} has no test samples")
+        trains.append(train)
+        tests.append(test)
+    return np.stack(trains), np.stack(tests)
+
+
+@dataclass
+class Task:
+    """Labels and splits shared by every store of a sweep."""
+
+    classes: np.ndarray  # affordance ids, sorted; label k means classes[k]
+    y: np.ndarray  # [N] labels 0..K-1
+    train: np.ndarray  # [S, N] bool
+    test: np.ndarray  # [S, N] bool
+    controls: np.ndarray | None  # [S, N] control-task labels
+
+    @classmethod
+    def build(cls, index: pd.DataFrame, config: SweepConfig) -> Task:
+        ids = index["affordance_id"].to_numpy()
+        classes = np.unique(ids)
+        y = np.searchsorted(classes, ids)
+        train, test = make_splits(index, config.seeds, config.split, classes)
+        controls = None
+        if config.control_task:
+            controls = np.stack([control_labels(index, y, seed) for seed in config.seeds])
+        return cls(classes, y, train, test, controls)
+
+
+def _fit_predict(probe: str, X, y, task: Task, layers, config: SweepConfig, on_epoch=None):
+    """Predictions ``[L, S, N]`` (numpy) of one probe kind for all layers and seeds, and the
+    iterations (L-BFGS steps or epochs) each problem ran, ``[L, S]``."""
+    import torch
+
+    from probing.probes import fit_linear_stack, fit_mlp_stack
+
+    device = resolve_device(config.device)
+    X = X.to(device)
+    y = torch.as_tensor(y).to(device)
+    train = torch.as_tensor(task.train).to(device)
+    n_classes = len(task.classes)
+    if probe == "linear":
+        stack = fit_linear_stack(X, y, train, n_classes, **asdict(config.linear))
+    else:
+        stack = fit_mlp_stack(X, y, train, n_classes, seeds=config.seeds, layer_ids=layers,
+                              on_epoch=on_epoch, **asdict(config.mlp))
+    logits = stack.logits if probe == "linear" else stack.decision_function(X)
+    return logits.argmax(-1).cpu().numpy(), stack.n_iter.cpu().numpy()
+
+
+def _metric_rows(model, condition, probe, layers, config: SweepConfig, task: Task, pred, control):
+    rows = []
+    y = task.y
+    for li, layer in enumerate(layers):
+        for si, seed in enumerate(config.seeds):
+            tr, te = task.train[si], task.test[si]
+            p = pred[li, si, te]
+            metrics = {
+                "accuracy": float(np.mean(p == y[te])),
+                "macro_f1": macro_f1(y[te], p),
+                "n_train": int(tr.sum()),
+                "n_test": int(te.sum()),
+                "chance_uniform": 1.0 / len(task.classes),
+                "chance_majority": majority_chance(y[tr], y[te]),
+            }
+            if control is not None:
+                c_pred, c_y = control
+                metrics["control_accuracy"] = float(np.mean(c_pred[li, si, te] == c_y[si, te]))
+                metrics["selectivity"] = metrics["accuracy"] - metrics["control_accuracy"]
+            rows += [(model, condition, layer, probe, seed, k, v) for k, v in metrics.items()]
+    return rows
+
+
+def _threads(config: SweepConfig, hidden_size: int) -> int | None:
+    """The torch CPU threads of the fits: the config's, else the sweep's default policy."""
+    if config.threads is not None:
+        return config.threads
+    return default_threads(resolve_device(config.device), hidden_size, few_cores=True)
+
+
+def _plan(stores: Sequence[Store], config: SweepConfig) -> list[tuple[Store, str, dict]]:
+    """``(store, condition, {probe: layers})`` for every condition of every store."""
+    plan = []
+    for store in stores:
+        conditions = ordered_conditions(store.conditions)
+        n_states = _num_states(store, conditions[0])
+        what = f"store {store.path} (model {store.model})"
+        layer_sets = {
+            probe: parse_layers(config.layer_spec(probe), n_states, what) for probe in config.probes
+        }
+        plan += [(store, condition, layer_sets) for condition in conditions]
+    return plan
+
+
+def _run_record(stores: Sequence[Store], config: SweepConfig, task: Task, iterations: dict):
+    return run_info(
+        asdict(config),
+        stores=[
+            {
+                "model": s.model,
+                "path": str(s.path),
+                "conditions": s.conditions,
+                **{k: s.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers")},
+            }
+            for s in stores
+        ],
+        classes=[int(c) for c in task.classes],
+        iterations=iterations,
+        split_sizes={
+            str(seed): {"train": int(task.train[i].sum()), "test": int(task.test[i].sum())}
+            for i, seed in enumerate(config.seeds)
+        },
+    )
+
+
+def sweep(
+    stores: Sequence[str | os.PathLike[str] | Store],
+    out: str | os.PathLike[str] | None,
+    config: SweepConfig | None = None,
+    *,
+    progress: bool = True,
+) -> SweepResult:
+    """Run the probes over every store, condition, layer and seed; write the tables to ``out``.
+
+    Args:
+        stores: store folders (or opened stores), one per model.
+        out: output folder (created), or None to keep the result in memory only.
+        config: what to run (default ``SweepConfig()``: linear probe, all layers, 3 seeds).
+        progress: show a progress bar.
+    """
+    from tqdm.auto import tqdm
+
+    config = (config or SweepConfig()).validate()
+    stores = load_stores(stores)
+    task = Task.build(stores[0].index, config)
+    plan = _plan(stores, config)
+
+    rows = []
+    correct: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+    swept_layers: dict[tuple[str, str], list[int]] = {}
+    iterations: dict[str, dict[str, float]] = {}
+    bar = tqdm(plan, desc="sweep", unit="condition", disable=not progress)
+    for store, condition, layer_sets in bar:
+        wanted = sorted({layer for layers in layer_sets.values() for layer in layers})
+        X = _load_layers(store, condition, wanted)
+        with torch_threads(_threads(config, X.shape[-1])):
+            for probe, layers in layer_sets.items():
+                where = f"{store.model}/{condition}/{probe}"
+                bar.set_postfix_str(where)
+
+                def on_epoch(epoch: int, where: str = where) -> None:
+                    bar.set_postfix_str(f"{where} epoch {epoch}", refresh=False)
+
+                Xs = X if layers == wanted else X[[wanted.index(layer) for layer in layers]]
+                with _refusing_bad_states(store, condition, layers):
+                    pred, n_iter = _fit_predict(probe, Xs, task.y, task, layers, config, on_epoch)
+                iterations[where] = {"mean": round(float(n_iter.mean()), 2),
+                                     "max": int(n_iter.max())}
+                control = None
+                if task.controls is not None:
+                    c_pred, _ = _fit_predict(
+                        probe, Xs, task.controls, task, layers, config, on_epoch
+                    )
+                    control = (c_pred, task.controls)
+                rows += _metric_rows(
+                    store.model, condition, probe, layers, config, task, pred, control
+                )
+                correct.setdefault((store.model, probe), {})[condition] = pred == task.y
+                swept_layers[(store.model, probe)] = layers
+        del X
+    bar.close()
+
+    deltas = []
+    for (model, probe), by_condition in correct.items():
+        if all(c in by_condition for c in DELTA_CONDITIONS):
+            deltas += delta_rows(model, probe, swept_layers[(model, probe)], by_condition,
+                                 task.test, config.seeds, config.bootstrap, config.permutations)
+    results = pd.DataFrame(rows, columns=list(RESULT_COLUMNS))
+    tables = {
+        "results": results,
+        "summary": summarise(results, config.seeds),
+        "delta": delta_frame(deltas, config.seeds),
+    }
+    return as_written(tables, _run_record(stores, config, task, iterations), out)

@@ -1,0 +1,312 @@
+"""Train the decoder (Sec. 4-5, Tab. 1): the loop, its schedule, resume and DDP.
+
+Run folder layout::
+
+    run.json             config (TrainConfig), versions, parameter counts, world size, best epoch
+    metrics.csv          one row per epoch (see :mod:`segmentation.metrics`)
+    curves.png           Fig. 2: val loss, val mean IoU at 0.5, val normal angular error
+    best.safetensors     trained weights of the best-validation-loss epoch
+    last.safetensors     trained weights after the last finished epoch
+    last_state.pt        optimizer state, epoch, best so far (see :mod:`segmentation.checkpoint`)
+
+Under ``torchrun --nproc_per_node N`` the loop runs DistributedDataParallel (NCCL on GPU, gloo on
+CPU). ``batch_size`` is the global batch (Tab. 1's 8), split over the processes, and every global
+batch holds the same frames whatever N; only rank 0 writes.
+
+Example (a seed fully determines a run on CPU: training ``seg_run``'s config again gives its
+weights):
+
+    >>> from segmentation.checkpoint import read_run_config
+    >>> config = dataclasses.replace(read_run_config(seg_run)[0], out=str(seg_out / "again"))
+    >>> run_dir = train(config, progress=False)
+    trained parameters: 11,406 (0.01M); frozen: 124,480; train 11 / val 4 frames; ...
+    >>> sorted(p.name for p in run_dir.iterdir())
+    ['best.safetensors', 'curves.png', 'last.safetensors', 'last_state.pt', 'metrics.csv',
+     'run.json']
+    >>> from safetensors.torch import load_file
+    >>> a, b = load_file(run_dir / "last.safetensors"), load_file(seg_run / "last.safetensors")
+    >>> all(torch.equal(a[k], b[k]) for k in a)
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from affprobe.device import resolve_device
+from affprobe.distributed import DistContext, init_distributed
+from affprobe.io import run_info, write_json
+from segmentation.checkpoint import (
+    load_training_state,
+    load_weights,
+    read_run_config,
+    save_training_state,
+    save_weights,
+    unwrap,
+)
+from segmentation.config import TrainConfig
+from segmentation.data import UMDSegmentationDataset
+from segmentation.losses import AffordanceLoss, class_weights
+from segmentation.metrics import EpochMeter, read_rows, write_rows
+from segmentation.model import build_model, trained_parameter_count
+
+#: Fields that may differ when resuming (they do not change what is trained).
+RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "resume", "allow_download", "normals_cache")
+
+
+def global_batches(n: int, batch_size: int, seed: int, epoch: int, world: int) -> list[list[int]]:
+    """Seeded shuffled global batches of an epoch; a last batch smaller than ``world`` is dropped
+    (so that every process gets at least one sample of every batch)."""
+    order = np.random.default_rng([seed, epoch]).permutation(n).tolist()
+    batches = [order[i : i + batch_size] for i in range(0, n, batch_size)]
+    return [b for b in batches if len(b) >= world]
+
+
+def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
+    """Linear warm-up to 1 over ``warmup_steps``, then cosine decay to 0 at ``total_steps``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    span = max(total_steps - warmup_steps, 1)
+    return 0.5 * (1.0 + math.cos(math.pi * min(step - warmup_steps, span) / span))
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {
+        k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()
+    }
+
+
+def _loader(dataset, batches: list[list[int]], config: TrainConfig, device: torch.device):
+    from torch.utils.data import DataLoader
+
+    return DataLoader(
+        dataset,
+        batch_sampler=batches,
+        num_workers=config.num_workers,
+        pin_memory=device.type == "cuda",
+    )
+
+
+def _check_resume(config: TrainConfig, run_dir: Path) -> dict:
+    stored, info = read_run_config(run_dir)
+    differ = [
+        f.name
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(config, f.name)
+    ]
+    if differ:
+        raise ValueError(
+            f"cannot resume {run_dir}: settings differ from the stored run: "
+            + ", ".join(f"{k} {getattr(stored, k)!r} -> {getattr(config, k)!r}" for k in differ)
+        )
+    return info
+
+
+def train(config: TrainConfig, progress: bool = True, stop_after: int | None = None) -> Path:
+    """Train (or, with ``config.resume``, continue) a run; return the run folder.
+
+    The config is validated first. ``stop_after`` ends this call after that epoch (1-based)
+    without changing the schedule, for time-sliced jobs that continue later with
+    ``resume=True``.
+    """
+    config.validate()
+    use_cuda = resolve_device(config.device).type == "cuda"
+    ctx = init_distributed(use_cuda)
+    try:
+        return _train(config, Path(config.out), ctx, progress and ctx.is_main, stop_after)
+    finally:
+        ctx.close()
+
+
+def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
+           stop_after: int | None) -> Path:
+    from tqdm.auto import tqdm
+
+    if config.batch_size % ctx.world_size:
+        raise ValueError(
+            f"batch_size {config.batch_size} (global) is not divisible by the {ctx.world_size} "
+            "processes"
+        )
+    has_run = (run_dir / "last.safetensors").is_file()
+    if config.resume and not has_run:
+        raise FileNotFoundError(f"nothing to resume: {run_dir / 'last.safetensors'} is missing")
+    if has_run and not config.resume:
+        raise FileExistsError(
+            f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
+        )
+    previous = _check_resume(config, run_dir) if config.resume else {}
+    device = resolve_device(config.device, ctx.local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+
+    torch.manual_seed(config.seed)
+    model = build_model(config)
+    backbone = getattr(model, "backbone", None)
+    if backbone is not None and hasattr(backbone, "check_size"):
+        backbone.check_size(config.size, config.size)
+    train_set = UMDSegmentationDataset(config.data, "train", config)
+    val_set = UMDSegmentationDataset(config.data, "val", config)
+    if ctx.is_main:
+        positive, total = train_set.pixel_counts(progress=progress)
+    ctx.barrier()
+    positive, total = train_set.pixel_counts()
+    weights = class_weights(positive, total, config.weight_cap)
+
+    n_trained = trained_parameter_count(model)
+    n_frozen = sum(p.numel() for p in model.parameters() if not p.requires_grad)
+    if ctx.is_main:
+        print(
+            f"trained parameters: {n_trained:,} ({n_trained / 1e6:.2f}M); frozen: "
+            f"{n_frozen:,}; train {len(train_set)} / val {len(val_set)} frames; "
+            f"world size {ctx.world_size}; device {device}",
+            flush=True,
+        )
+    model = model.to(device)
+    if ctx.is_distributed and device.type == "cuda":
+        model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    if ctx.is_distributed:
+        model = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    lambda_n, lambda_s = (0.0, 0.0) if config.no_normals else (config.lambda_n, config.lambda_s)
+    loss_fn = AffordanceLoss(weights, lambda_n, lambda_s, config.gamma).to(device)
+
+    start_epoch, best = 0, {"val_loss": math.inf, "epoch": 0}
+    if config.resume:
+        load_weights(model, run_dir / "last.safetensors", config.arch)
+        start_epoch, best = load_training_state(run_dir, optimizer, device)
+    rows = read_rows(run_dir / "metrics.csv", start_epoch) if ctx.is_main else []
+
+    steps_per_epoch = len(global_batches(len(train_set), config.batch_size, 0, 0, ctx.world_size))
+    if steps_per_epoch == 0:
+        raise ValueError(f"the training split has {len(train_set)} frames, too few for one batch")
+    total_steps = steps_per_epoch * config.epochs
+    warmup_steps = max(1, round(config.warmup_epochs * steps_per_epoch))
+    autocast = dict(
+        device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and config.amp
+    )
+    info = {
+        "trained_parameters": n_trained,
+        "frozen_parameters": n_frozen,
+        "class_weights": weights.tolist(),
+        "pixel_counts": {"positive": positive, "total": total},
+        "frames": {"train": len(train_set), "val": len(val_set)},
+        "world_size": ctx.world_size,
+        "device": str(device),
+    }
+    if ctx.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "run.json", {**previous, **run_info(config, **info)})
+
+    last_epoch = config.epochs if stop_after is None else min(stop_after, config.epochs)
+    for epoch in range(start_epoch, last_epoch):
+        started = time.time()
+        model.train()
+        train_set.set_epoch(epoch)
+        batches = [
+            np.array_split(b, ctx.world_size)[ctx.rank].tolist()
+            for b in global_batches(
+                len(train_set), config.batch_size, config.seed, epoch, ctx.world_size
+            )
+        ]
+        meter = EpochMeter(device)
+        bar = tqdm(
+            _loader(train_set, batches, config, device),
+            total=len(batches),
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            disable=not progress,
+            leave=False,
+        )
+        for i, batch in enumerate(bar):
+            step = epoch * steps_per_epoch + i
+            lr = config.lr * lr_factor(step, warmup_steps, total_steps)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            batch = _to(batch, device)
+            with torch.autocast(**autocast):
+                outputs = model(batch["image"])
+            parts = loss_fn(outputs, batch)
+            optimizer.zero_grad(set_to_none=True)
+            parts["total"].backward()
+            optimizer.step()
+            meter.add_loss(parts, len(batch["image"]))
+            bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}")
+        meter.reduce(ctx)
+        row = {"epoch": epoch + 1, "lr": lr, **meter.row("train", False)}
+        row.update(_validate(model, val_set, config, device, ctx, loss_fn, autocast))
+        row["seconds"] = round(time.time() - started, 2)
+        if ctx.is_main:
+            rows.append(row)
+            improved = row["val_loss"] < best["val_loss"]
+            if improved:
+                best = {"val_loss": row["val_loss"], "epoch": epoch + 1}
+            _save_epoch(model, optimizer, run_dir, config, rows, epoch + 1, best, improved)
+            if progress:
+                tqdm.write(
+                    f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}"
+                    f"  mIoU {row['val_miou']:.3f}  normal {row['val_normal_deg']:.1f} deg"
+                )
+    divergence = _max_divergence(model, ctx)
+    if ctx.is_main:
+        info.update(
+            best_epoch=best["epoch"],
+            best_val_loss=best["val_loss"],
+            epochs_done=last_epoch,
+            max_param_divergence=divergence,
+        )
+        write_json(run_dir / "run.json", {**previous, **run_info(config, **info)})
+    ctx.barrier()
+    return run_dir
+
+
+def _validate(model, dataset, config, device, ctx: DistContext, loss_fn,
+              autocast) -> dict[str, float]:
+    model.eval()
+    mine = list(range(ctx.rank, len(dataset), ctx.world_size))
+    per_rank = max(config.batch_size // ctx.world_size, 1)
+    batches = [mine[i : i + per_rank] for i in range(0, len(mine), per_rank)]
+    meter = EpochMeter(device)
+    with torch.no_grad():
+        for batch in _loader(dataset, batches, config, device):
+            batch = _to(batch, device)
+            with torch.autocast(**autocast):
+                outputs = unwrap(model)(batch["image"])
+            meter.add_loss(loss_fn(outputs, batch), len(batch["image"]))
+            meter.add_predictions(outputs, batch)
+    meter.reduce(ctx)
+    return meter.row("val", True)
+
+
+def _save_epoch(model, optimizer, run_dir, config, rows, epoch, best, improved) -> None:
+    from segmentation.plots import plot_curves
+
+    save_weights(model, run_dir / "last.safetensors", config.arch)
+    if improved:
+        save_weights(model, run_dir / "best.safetensors", config.arch)
+    save_training_state(run_dir, optimizer, epoch, best)
+    write_rows(run_dir / "metrics.csv", rows)
+    plot_curves([run_dir / "metrics.csv"], path=run_dir / "curves.png")
+
+
+def _max_divergence(model: nn.Module, ctx: DistContext) -> float:
+    """Largest difference of any trained parameter from rank 0's (0 when DDP keeps them in sync)."""
+    if not ctx.is_distributed:
+        return 0.0
+    import torch.distributed as dist
+
+    worst = torch.zeros(1, dtype=torch.float64, device=next(model.parameters()).device)
+    for p in model.parameters():
+        if p.requires_grad:
+            reference = p.detach().clone()
+            dist.broadcast(reference, src=0)
+            worst = torch.maximum(worst, (p.detach() - reference).abs().max().double())
+    return float(ctx.all_reduce(worst, "max"))

@@ -1,0 +1,112 @@
+"""`segment report` and the figures: mean ± std over seeds, published columns, Fig. 3 / Fig. 4,
+and plot functions that draw into a given axes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from matplotlib.container import BarContainer
+from PIL import Image
+
+from affprobe.figures import new_figure
+from segmentation.evaluate import evaluate_checkpoint, evaluate_folders
+from segmentation.plots import plot_curves, plot_examples, plot_per_class
+from segmentation.published import PUBLISHED_PER_CLASS, PUBLISHED_TAB2
+from segmentation.report import load_groups, write_report
+
+
+def _seed_evals(write_pairs, tmp_path) -> list[dict]:
+    """Two "seeds" of folder evaluations of noisy predictions, in ``tmp_path/ev0``, ``ev1``."""
+    rng = np.random.default_rng(5)
+    gt = [rng.integers(0, 8, (16, 16)).astype(np.uint8) for _ in range(2)]
+    names = ["knife_02_00000001.png", "mug_02_00000001.png"]
+    write_pairs(tmp_path / "gt", names, gt)
+    evals = []
+    for seed in range(2):
+        noisy = [np.where(rng.random(g.shape) < 0.7 + 0.1 * seed, g, 0).astype(np.uint8)
+                 for g in gt]
+        write_pairs(tmp_path / f"pred{seed}", names, noisy)
+        result = evaluate_folders(tmp_path / f"pred{seed}", tmp_path / "gt",
+                                  tmp_path / f"ev{seed}", progress=False)
+        evals.append(result.summary)
+    return evals
+
+
+@pytest.mark.slow
+def test_report_tables_show_mean_and_std_over_seeds(segment, write_pairs, tmp_path):
+    evals = _seed_evals(write_pairs, tmp_path)
+    code, _, _ = segment(["report", "--run", f"ours={tmp_path / 'ev0'},{tmp_path / 'ev1'}",
+                          "--out", str(tmp_path / "rep")])
+    assert code == 0
+    tab3 = (tmp_path / "rep" / "tab3_per_class.md").read_text()
+    cut = [s["per_class"]["cut"]["jaccard"] for s in evals]
+    cut_row = tab3.split("| cut |")[1].splitlines()[0]
+    assert f"| cut | {np.mean(cut):.2f} ± {np.std(cut):.2f} | " in tab3
+    # The published columns sit in the row of their class (cut is label 2).
+    assert f"| {PUBLISHED_PER_CLASS['M2F-AFF (published)'][1]:.2f} |" in cut_row
+    assert tab3.splitlines()[1] == "|---" + "|---:" * (1 + len(PUBLISHED_PER_CLASS)) + "|"
+    tab2 = list(csv.reader((tmp_path / "rep" / "tab2_main.csv").open()))
+    assert tab2[1 : 1 + len(PUBLISHED_TAB2)] == [list(row) for row in PUBLISHED_TAB2]
+    assert tab2[-1][0] == "ours (2 runs)"
+    assert r"\begin{tabular}{lrr}" in (tmp_path / "rep" / "tab2_main.tex").read_text()
+    report = (tmp_path / "rep" / "report.md").read_text()
+    assert report.startswith("**Tab. 2 style: aff-seg-eval protocol") and "**Tab. 4 style" in report
+    assert Image.open(tmp_path / "rep" / "fig3_per_class.png").size[0] > 100
+    assert not (tmp_path / "rep" / "fig4_examples.png").exists()  # folder evals have no examples
+    code, _, err = segment(["report", "--run", "ours", "--out", str(tmp_path / "r2")])
+    assert code == 2 and "LABEL=DIR" in err
+
+
+@pytest.mark.slow
+def test_report_fig4_grid_from_checkpoint_examples(eval_scenes, narrow_run, tmp_path):
+    result = evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / "ev", progress=False,
+                                 examples=2)
+    written = write_report({"tiny": [result]}, tmp_path / "rep")  # an in-memory result
+    grid = Image.open(written["fig4_examples.png"])
+    assert grid.size[1] > grid.size[0] / 4  # two rows of four panels
+    tab4 = (tmp_path / "rep" / "tab4_normals.md").read_text()
+    summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
+    assert f"{summary['normals']['model']['mean']:.2f}°" in tab4
+    assert not math.isnan(summary["normals"]["constant_baseline"]["mean"])
+    assert json.loads(written["run.json"].read_text())["runs"] == {"tiny": [str(tmp_path / "ev")]}
+
+
+def test_plots_draw_into_the_given_axes_and_return_its_figure(write_pairs, tmp_path):
+    _seed_evals(write_pairs, tmp_path)
+    fig, (ax,) = new_figure()
+    groups = load_groups({"ours": [tmp_path / "ev0", tmp_path / "ev1"]})
+    assert plot_per_class(groups, ax=ax) is fig
+    bars = [c for c in ax.containers if isinstance(c, BarContainer)]
+    assert len(bars) == 2 and len(bars[0]) == 7  # ours and published M2F-AFF, 7 classes
+    means = [np.mean([g.stat("per_class", c, "jaccard")[0] for g in groups])
+             for c in ("grasp", "cut")]
+    np.testing.assert_allclose([b.get_height() for b in bars[0][:2]], np.nan_to_num(means))
+
+    metrics = tmp_path / "run" / "metrics.csv"
+    metrics.parent.mkdir()
+    metrics.write_text("epoch,val_loss,val_miou,val_normal_deg\n1,0.9,0.1,40\n2,0.7,0.2,35\n")
+    fig, axes = new_figure(3)
+    assert plot_curves([metrics], axes=axes, path=tmp_path / "curves.png") is fig
+    assert [list(ax.lines[0].get_ydata()) for ax in axes] == [[0.9, 0.7], [0.1, 0.2], [40, 35]]
+    assert Image.open(tmp_path / "curves.png").size[0] > 100
+
+
+def test_plot_examples_fills_a_grid_of_axes(tmp_path):
+    examples = tmp_path / "examples"
+    examples.mkdir()
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    for name in ("knife_02_00000001", "mug_02_00000001"):
+        for part in ("rgb", "gt", "pred"):
+            Image.fromarray(rgb).save(examples / f"{name}_{part}.png")
+    Image.fromarray(rgb + 128).save(examples / "mug_02_00000001_normals.png")
+    fig, axes = new_figure(4, 2, width=2.0, height=2.0)
+    assert plot_examples(examples, axes=axes) is fig
+    # A model without normals has no normals image: that panel says so instead.
+    assert [len(ax.images) for ax in axes] == [1, 1, 1, 0, 1, 1, 1, 1]
+    assert axes[3].texts[0].get_text() == "no normals"
+    assert [ax.get_title() for ax in axes[:4]] == ["RGB", "Ground truth", "Prediction",
+                                                   "Predicted normals"]
