@@ -1,4 +1,4 @@
-"""Small I/O helpers shared by both halves: atomic writes, the cache folder, run metadata."""
+"""Small I/O helpers shared by both halves: durable atomic writes, the cache folder, run records."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from affprobe.faults import write_boundary
 
 _VERSIONED = (
     "affprobe",
@@ -43,9 +45,39 @@ def cache_dir() -> Path:
     return Path(base) / "affprobe"
 
 
+def fsync_path(path: str | os.PathLike[str]) -> None:
+    """Flush a file's or a folder's data to the disk (``fsync``)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: str | os.PathLike[str]) -> None:
+    """``fsync`` every file and folder under ``root`` (before the folder is renamed into place)."""
+    for folder, _, files in os.walk(root):
+        for name in files:
+            fsync_path(os.path.join(folder, name))
+        fsync_path(folder)
+
+
+def commit(tmp: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """Rename a finished temporary file or folder onto ``path`` durably (a write boundary).
+
+    The caller has flushed ``tmp`` (:func:`fsync_path` / :func:`fsync_tree`); after the rename
+    the parent folder is flushed too, so the new name survives a power cut.
+    """
+    path = Path(path)
+    write_boundary(path)
+    os.replace(tmp, path)
+    fsync_path(path.parent)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
+    """Yield a temporary path beside ``path``; flush and rename it onto ``path`` only on success.
 
     Example:
         >>> with atomic_path(scratch / "notes.txt") as tmp:
@@ -63,7 +95,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp creates 0600; give the usual mode
-        os.replace(tmp_path, path)
+        fsync_path(tmp_path)
+        commit(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -136,3 +169,24 @@ def sha256_json(obj: Any) -> str:
     """Hex SHA-256 of the canonical JSON form of ``obj``."""
     text = json.dumps(to_jsonable(obj), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def read_json(path: str | os.PathLike[str], *, fix: str = "restore it or recreate it") -> Any:
+    """Parse a JSON file; a missing or corrupt file raises one error naming it and ``fix``.
+
+    Example:
+        >>> _ = write_text(scratch / "half.json", '{"a": 1')
+        >>> read_json(scratch / "half.json", fix="delete the folder")
+        Traceback (most recent call last):
+        ...
+        affprobe.errors.CorruptFileError: .../half.json: not valid JSON (...); delete the folder
+    """
+    from affprobe.errors import CorruptFileError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing; {fix}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CorruptFileError(f"{path}: not valid JSON ({err}); {fix}") from None

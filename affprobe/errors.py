@@ -1,0 +1,72 @@
+"""Expected failures, and the one line a command prints for each.
+
+Anything a user can cause or fix (a missing or corrupt file, a read-only or full output folder,
+a folder owned by another command, a refused pickle, bad settings) becomes one line naming the
+file or value and what to do, and exit code 2. Anything else is a bug and keeps its traceback.
+``AFFPROBE_DEBUG=1`` shows the traceback of an expected failure too.
+
+Example:
+    >>> import errno
+    >>> print(one_line(OSError(errno.ENOSPC, "No space left on device", "/runs/x/last.pt")))
+    /runs/x/last.pt: No space left on device; free some space and run the same command again ...
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+
+DEBUG_ENV = "AFFPROBE_DEBUG"
+
+
+class AffprobeError(Exception):
+    """An expected failure whose message is the one line to show (names the file and the fix)."""
+
+
+class FolderInUseError(AffprobeError):
+    """Another process holds the output folder's lock."""
+
+
+class FolderOwnershipError(AffprobeError):
+    """The output folder was made by another command, or holds things affprobe did not write."""
+
+
+class CorruptFileError(AffprobeError, ValueError):
+    """A file exists but cannot be read as what it should be (truncated, altered, not JSON...)."""
+
+
+_OS_HINTS = {
+    errno.ENOSPC: "free some space and run the same command again (finished work is kept)",
+    errno.EDQUOT: "free some space and run the same command again (finished work is kept)",
+    errno.EACCES: "make it writable or choose another output folder",
+    errno.EPERM: "make it writable or choose another output folder",
+    errno.EROFS: "the file system is read-only; choose another output folder",
+    errno.ENOENT: "check the path",
+    errno.ENOTDIR: "a file stands where a folder is expected; check the path",
+    errno.EISDIR: "a folder stands where a file is expected; check the path",
+    errno.EEXIST: "choose another output folder",
+}
+
+
+def debug() -> bool:
+    """True when ``AFFPROBE_DEBUG`` asks for tracebacks."""
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def one_line(err: BaseException) -> str | None:
+    """The message to show for an expected failure, or None for a bug (keep the traceback)."""
+    if isinstance(err, AffprobeError):
+        return str(err)
+    if isinstance(err, OSError) and err.errno in _OS_HINTS:
+        where = err.filename or ""
+        text = err.strerror or str(err)
+        if where and str(where) in text:
+            where = ""
+        head = f"{where}: {text}" if where else text
+        hint = _OS_HINTS[err.errno]
+        return head if hint in head else f"{head}; {hint}"
+    if isinstance(err, (ValueError, FileNotFoundError, FileExistsError)):
+        return str(err)
+    if isinstance(err, KeyError) and err.args:
+        return str(err.args[0])
+    return None
