@@ -45,6 +45,7 @@ _OS_HINTS = {
     errno.ENOTDIR: "a file stands where a folder is expected; check the path",
     errno.EISDIR: "a folder stands where a file is expected; check the path",
     errno.EEXIST: "choose another output folder",
+    errno.ENOTEMPTY: "choose another output folder",
 }
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import errno
 import os
 import signal
+import stat
 from pathlib import Path
 
 ENV = "AFFPROBE_FAULT"
@@ -46,7 +47,8 @@ def write_boundary(path: str | os.PathLike[str]) -> None:
         with open(log, "a", encoding="utf-8") as fh:
             fh.write(f"{_count} {path}\n")
             fh.flush()
-            os.fsync(fh.fileno())
+            if stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # a FIFO (a test's gate) has no fsync
+                os.fsync(fh.fileno())
     if not spec:
         return
     kind, n = parse_fault(spec)

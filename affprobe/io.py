@@ -97,6 +97,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp creates 0600; give the usual mode
         fsync_path(tmp_path)
         commit(tmp_path, path)
+    except OSError as err:
+        if err.filename in (None, str(tmp_path)):  # e.g. a full disk: name the target instead
+            raise OSError(err.errno, err.strerror or str(err), str(path)) from err
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

@@ -59,8 +59,24 @@ def folder_kind(folder: str | os.PathLike[str]) -> str | None:
     return None if record is None else record.get("kind")
 
 
+def is_temporary(path: str | os.PathLike[str]) -> bool:
+    """True for the temporary name of an unfinished atomic write (``.<name>.<random>.tmp``)."""
+    name = Path(path).name
+    return name.startswith(".") and name.endswith(".tmp")
+
+
+def remove_temporaries(folder: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporaries a killed run left in ``folder`` (not below it); call it while
+    holding the folder's lock, when no other process can be writing there. Returns them."""
+    stale = [p for p in Path(folder).iterdir() if is_temporary(p) and p.is_file()]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def _contents(folder: Path) -> list[Path]:
-    return [p for p in folder.iterdir() if p.name not in _IGNORED]
+    """What makes a folder non-empty: not the lock, nor a killed write's temporary."""
+    return [p for p in folder.iterdir() if p.name not in _IGNORED and not is_temporary(p)]
 
 
 def check_ownership(folder: str | os.PathLike[str], kind: str,

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from affprobe.config import option
-from affprobe.io import cache_dir, write_run_info
+from affprobe.io import cache_dir, commit, fsync_path, write_run_info
 from affprobe.synth_geometry import (
     Part,
     Pose,
@@ -297,7 +297,8 @@ def render_dataset(
         umask = os.umask(0)
         os.umask(umask)
         tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private
-        os.replace(tmp, out)
+        fsync_path(tmp)
+        commit(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -320,7 +321,7 @@ def _render_into(root: Path, config: SynthConfig, progress: bool, tqdm) -> None:
     write_split_file(root, split)
     write_intrinsics(root, frame_intrinsics(config.height, config.width), config.height,
                      config.width)
-    write_run_info(root, config, kind="synthetic UMD set")
+    write_run_info(root, config, kind="segment synth")
 
 
 def default_image_root(progress: bool = False) -> Path:

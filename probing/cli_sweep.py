@@ -29,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="an activation store (repeat for more models)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder: new, empty, or one that probe sweep made")
     sweep_spec = add_config_arguments(p, SweepConfig)
     p.set_defaults(func=lambda args: _sweep(args, config_from_arguments(sweep_spec, args)))
 
@@ -46,7 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="a sweep output folder (repeat to combine models)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="report folder")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="report folder: new, empty, or one that probe report made")
     report_spec = add_config_arguments(p, ReportConfig)
     p.set_defaults(func=lambda args: _report(args, config_from_arguments(report_spec, args)))
 

@@ -5,6 +5,9 @@ prompt set and image set), splits the samples once per seed (:mod:`prompts.split
 seeds the MLP), trains all layers and seeds of a condition as one batched computation
 (:mod:`probing.probes`), and returns a :class:`~probing.results.SweepResult`, written into ``out``
 as ``results.csv``, ``summary.csv``, ``delta.csv`` and ``run.json`` (:mod:`probing.results`).
+``out`` is opened before anything is computed (:func:`affprobe.runfolder.output_folder`: new,
+empty or a ``probe sweep`` folder, writable, locked for the run), and every store file is checked
+against the size and SHA-256 its manifest records before a probe is fitted.
 
 Example:
     >>> config = SweepConfig(layers="1:3", seeds=(41,), bootstrap=100, permutations=100)
@@ -27,10 +30,12 @@ import pandas as pd
 
 from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.io import run_info
+from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from probing.config import SweepConfig, parse_layers
 from probing.results import (
     DELTA_CONDITIONS,
     RESULT_COLUMNS,
+    SWEEP_KIND,
     SweepResult,
     as_written,
     delta_frame,
@@ -44,7 +49,8 @@ from prompts.splits import SPLIT_KINDS
 
 
 def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
-    """Open stores and check that they can be swept together.
+    """Open stores, verify their files (:meth:`Store.verify`) and check that they can be swept
+    together.
 
     One store per model; all must come from the same prompt set and image set (manifest
     ``prompt_set_hash``, ``image_set_hash``) and list the same samples in the same order.
@@ -52,6 +58,8 @@ def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
     if not paths:
         raise ValueError("no stores given")
     stores = [p if isinstance(p, Store) else open_store(p) for p in paths]
+    for store in stores:
+        store.verify()
     first = stores[0]
     seen: dict[str, Path] = {}
     for store in stores:
@@ -251,9 +259,23 @@ def _plan(stores: Sequence[Store], config: SweepConfig) -> list[tuple[Store, str
     return plan
 
 
-def _run_record(stores: Sequence[Store], config: SweepConfig, task: Task, iterations: dict):
+Plan = Sequence[tuple[Store, str, dict[str, list[int]]]]
+
+
+def _swept(plan: Plan) -> list[dict]:
+    """What the sweep fits, as its run record lists it: model, condition, probe, layers."""
+    return [
+        {"model": store.model, "condition": condition, "probe": probe, "layers": layers}
+        for store, condition, layer_sets in plan
+        for probe, layers in layer_sets.items()
+    ]
+
+
+def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: Task,
+                iterations: dict):
     return run_info(
         asdict(config),
+        kind=SWEEP_KIND,
         stores=[
             {
                 "model": s.model,
@@ -263,6 +285,7 @@ def _run_record(stores: Sequence[Store], config: SweepConfig, task: Task, iterat
             }
             for s in stores
         ],
+        swept=_swept(plan),
         classes=[int(c) for c in task.classes],
         iterations=iterations,
         split_sizes={
@@ -287,12 +310,23 @@ def sweep(
         config: what to run (default ``SweepConfig()``: linear probe, all layers, 3 seeds).
         progress: show a progress bar.
     """
+    config = (config or SweepConfig()).validate()
+    if out is None:
+        return _sweep(stores, None, config, progress)
+    with output_folder(out, SWEEP_KIND) as folder:
+        remove_temporaries(folder)
+        return _sweep(stores, folder, config, progress)
+
+
+def _sweep(stores: Sequence[str | os.PathLike[str] | Store], out: Path | None,
+           config: SweepConfig, progress: bool) -> SweepResult:
     from tqdm.auto import tqdm
 
-    config = (config or SweepConfig()).validate()
     stores = load_stores(stores)
     task = Task.build(stores[0].index, config)
     plan = _plan(stores, config)
+    if out is not None:  # the folder is a sweep's from the start; its tables are recorded last
+        mark_folder(out, SWEEP_KIND, asdict(config), swept=_swept(plan))
 
     rows = []
     correct: dict[tuple[str, str], dict[str, np.ndarray]] = {}
@@ -340,4 +374,4 @@ def sweep(
         "summary": summarise(results, config.seeds),
         "delta": delta_frame(deltas, config.seeds),
     }
-    return as_written(tables, _run_record(stores, config, task, iterations), out)
+    return as_written(tables, _run_record(stores, config, plan, task, iterations), out)

@@ -27,7 +27,8 @@ from typing import Any, NamedTuple
 
 from affprobe.checkpoints import resolve_checkpoint
 from affprobe.device import resolve_device
-from affprobe.io import sha256_json
+from affprobe.errors import CorruptFileError
+from affprobe.io import read_json, sha256_json
 
 #: Architectures the extraction engine knows (it relies on Qwen3-VL's M-RoPE and DeepStack API).
 SUPPORTED_MODEL_TYPES: tuple[str, ...] = ("qwen3_vl",)
@@ -35,6 +36,7 @@ DTYPES: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
 _PICKLED_SUFFIXES = (".bin", ".pt", ".pth")
 _PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
 _VOLATILE_CONFIG_KEYS = ("transformers_version", "_name_or_path", "_commit_hash")
+_RESTORE = "restore the checkpoint folder (copy or download it again)"
 
 
 @dataclass(frozen=True)
@@ -167,25 +169,58 @@ def resolve_model(
     )
 
 
-def num_hidden_states(path: str | os.PathLike[str]) -> int:
-    """The number of ``hidden_states`` entries (decoder layers + 1) of a checkpoint folder, from
-    its ``config.json`` alone (no weights are read)."""
+def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A checkpoint folder's ``config.json``; a missing or corrupt one is named."""
     file = Path(path) / "config.json"
     if not file.exists():
         raise FileNotFoundError(f"{path}: no config.json; not a Hugging Face checkpoint folder")
-    config = json.loads(file.read_text(encoding="utf-8"))
-    layers = config.get("text_config", config).get("num_hidden_layers")
+    config = read_json(file, fix=_RESTORE)
+    if not isinstance(config, dict):
+        raise CorruptFileError(f"{file}: expected a JSON object; {_RESTORE}")
+    return config
+
+
+def num_hidden_states(path: str | os.PathLike[str]) -> int:
+    """The number of ``hidden_states`` entries (decoder layers + 1) of a checkpoint folder, from
+    its ``config.json`` alone (no weights are read)."""
+    config = read_config(path)
+    text = config.get("text_config", config)
+    layers = text.get("num_hidden_layers") if isinstance(text, dict) else None
     if not isinstance(layers, int):
-        raise ValueError(f"{file}: no text_config.num_hidden_layers")
+        raise ValueError(f"{Path(path) / 'config.json'}: no text_config.num_hidden_layers")
     return layers + 1
 
 
 def config_hash(path: str | os.PathLike[str]) -> str:
     """SHA-256 of a checkpoint's ``config.json`` (without version and path fields)."""
-    config = json.loads((Path(path) / "config.json").read_text(encoding="utf-8"))
+    config = read_config(path)
     for key in _VOLATILE_CONFIG_KEYS:
         config.pop(key, None)
     return sha256_json(config)
+
+
+def check_safetensors(file: str | os.PathLike[str]) -> None:
+    """Refuse a weight file whose safetensors header is unreadable or whose size differs from
+    what the header describes (a truncated download or copy); reads the header only."""
+    file = Path(file)
+    size = file.stat().st_size
+    with open(file, "rb") as fh:
+        raw = fh.read(8)
+        length = struct.unpack("<Q", raw)[0] if len(raw) == 8 else -1
+        try:
+            header = json.loads(fh.read(length)) if 0 < length <= size - 8 else None
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            header = None
+    if not isinstance(header, dict):
+        raise CorruptFileError(f"{file}: not a readable safetensors file; {_RESTORE}")
+    ends = [v["data_offsets"][1] for k, v in header.items()
+            if k != "__metadata__" and isinstance(v, dict) and "data_offsets" in v]
+    needed = 8 + length + max(ends, default=0)
+    if size != needed:
+        raise CorruptFileError(
+            f"{file} holds {size} bytes, its header describes {needed}: the file is truncated "
+            f"or damaged; {_RESTORE}"
+        )
 
 
 def weight_files(path: str | os.PathLike[str], allow_pickle: bool = False) -> list[Path]:
@@ -261,6 +296,43 @@ def _processor_path(path: Path, spec: ModelSpec | None, allow_download: bool) ->
     )
 
 
+def check_checkpoint(path: str | os.PathLike[str], allow_pickle: bool = False) -> list[Path]:
+    """Check a checkpoint folder without loading it: a readable ``config.json`` of a supported
+    ``model_type``, weight files that may be loaded, safetensors headers that match the files'
+    sizes. Returns the weight files; the first problem raises one error naming the file."""
+    path = Path(path)
+    model_type = read_config(path).get("model_type")
+    if model_type not in SUPPORTED_MODEL_TYPES:
+        raise ValueError(
+            f"{path}: model_type {model_type!r} is not supported; the extraction engine "
+            f"handles {', '.join(SUPPORTED_MODEL_TYPES)}"
+        )
+    files = weight_files(path, allow_pickle)
+    for file in files:
+        if file.suffix == ".safetensors":
+            check_safetensors(file)
+    return files
+
+
+def _load_network(auto: Any, path: Path, dtype: Any, files: list[Path]) -> Any:
+    """``auto.from_pretrained``, with a weight file it cannot read named as corrupt."""
+    import pickle
+
+    from safetensors import SafetensorError
+
+    safe = files[0].suffix == ".safetensors"
+    # torch.load reports a damaged pickle as any of these; safetensors as its own error
+    unreadable = (SafetensorError,) if safe else (pickle.UnpicklingError, EOFError, RuntimeError,
+                                                  OSError)
+    try:
+        return auto.from_pretrained(path, dtype=dtype, trust_remote_code=False,
+                                    use_safetensors=safe)
+    except unreadable as err:
+        names = ", ".join(f.name for f in files)
+        raise CorruptFileError(f"{path}: cannot read the weights ({names}: {err}); "
+                               f"{_RESTORE}") from None
+
+
 def load_model(
     model: ResolvedModel | str | os.PathLike[str],
     checkpoint: str | os.PathLike[str] | None = None,
@@ -290,23 +362,11 @@ def load_model(
     if not isinstance(model, ResolvedModel):
         model = resolve_model(model, checkpoint, allow_download)
     name, path, spec = model
-    if not (path / "config.json").exists():
-        raise FileNotFoundError(f"{path}: no config.json; not a Hugging Face checkpoint folder")
+    files = check_checkpoint(path, allow_pickle)
     config = AutoConfig.from_pretrained(path, trust_remote_code=False)
-    if config.model_type not in SUPPORTED_MODEL_TYPES:
-        raise ValueError(
-            f"{path}: model_type {config.model_type!r} is not supported; the extraction engine "
-            f"handles {', '.join(SUPPORTED_MODEL_TYPES)}"
-        )
-    files = weight_files(path, allow_pickle)
     torch_dtype = resolve_dtype(dtype, torch_device, config)
     processor_path = _processor_path(path, spec, allow_download)
-    network = AutoModelForImageTextToText.from_pretrained(
-        path,
-        dtype=torch_dtype,
-        use_safetensors=files[0].suffix == ".safetensors",
-        trust_remote_code=False,
-    )
+    network = _load_network(AutoModelForImageTextToText, path, torch_dtype, files)
     processor = AutoProcessor.from_pretrained(processor_path, trust_remote_code=False)
     return LoadedModel(
         model=network.to(torch_device).eval(),

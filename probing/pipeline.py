@@ -5,12 +5,16 @@ protocol (Sec. 4.4, 7.1) for a machine with a GPU and both checkpoints; ``demo()
 pipeline offline on two small random models (``tiny`` and ``tiny-control``) and the synthetic
 image set, on a laptop CPU in a few minutes. Layout of ``out``::
 
-    out/stores/<model>/   activation stores (probing.store format)
-    out/sweep/            results.csv, summary.csv, delta.csv, run.json
+    out/stores/<model>/   activation stores (probing.store format), ``probe extract`` folders
+    out/sweep/            results.csv, summary.csv, delta.csv, run.json: a ``probe sweep`` folder
     out/REPORT.md         plots, tables (out/tables/), run.json with this run's config
+                          (``kind: "probe run"``)
 
 Everything is validated first: a bad setting, or a layer outside a model's range (read from its
-``config.json``), fails before any extraction.
+``config.json``), fails before any extraction. ``out`` is then opened for the whole run
+(:func:`affprobe.runfolder.output_folder`: new, empty or a ``probe run`` folder, writable,
+locked), so a killed run resumes from its stores when run again, in place or after the folder
+was moved.
 
 Example:
     >>> config = demo_config("reports/demo")
@@ -28,8 +32,12 @@ import re
 from dataclasses import asdict
 from pathlib import Path
 
+from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from probing.config import ExtractConfig, ReportConfig, RunConfig, SweepConfig, parse_layers
-from probing.models import ResolvedModel, num_hidden_states, resolve_model
+from probing.models import ResolvedModel, check_checkpoint, num_hidden_states, resolve_model
+
+#: The ``run.json`` kind of a ``probe run`` (and ``probe demo``) folder.
+RUN_KIND = "probe run"
 
 DEMO_NOTE = (
     "Demo on two small *random* Qwen3-VL models (`tiny`, with `tiny-control` as its control) "
@@ -59,24 +67,33 @@ def run(config: RunConfig, *, progress: bool = True) -> Path:
     """
     from probing.extract import extract_store
     from probing.layer_sweep import sweep
-    from probing.reports import report
+    from probing.reports import check_report_source, write_report
 
     config.validate()
-    out = Path(config.out)
     models = []
     for model, checkpoint in config.models():
         resolved = resolve_model(model, checkpoint, config.extract.allow_download)
+        check_checkpoint(resolved.path, config.extract.allow_pickle)
         _check_layers(config.sweep, resolved)
-        extract = dataclasses.replace(
-            config.extract, model=model, checkpoint=checkpoint,
-            out=str(out / "stores" / store_name(model)),
-        )
-        models.append((extract, resolved))
-    stores = [
-        extract_store(extract, resolved=resolved, progress=progress) for extract, resolved in models
-    ]
-    result = sweep(stores, out / "sweep", config.sweep, progress=progress)
-    return report(result, out, config.report, pipeline=asdict(config))
+        models.append((model, checkpoint, resolved))
+    main = int(os.environ.get("RANK", "0")) == 0  # under torchrun, rank 0 owns the folder
+    with output_folder(config.out, RUN_KIND, lock=main) as out:
+        if main:
+            remove_temporaries(out)
+            mark_folder(out, RUN_KIND, config.report, results=[str(out / "sweep")],
+                        pipeline=asdict(config))
+        stores = []
+        for model, checkpoint, resolved in models:
+            extract = dataclasses.replace(
+                config.extract, model=model, checkpoint=checkpoint,
+                out=str(out / "stores" / store_name(model)),
+            )
+            stores.append(extract_store(extract, resolved=resolved, progress=progress))
+        if not main:  # the ranks share the extraction; rank 0 sweeps and reports
+            return out / "REPORT.md"
+        result = sweep(stores, out / "sweep", config.sweep, progress=progress)
+        check_report_source(result, config.report)
+        return write_report(result, out, config.report)
 
 
 def demo_config(out: str | os.PathLike[str] = "reports/demo") -> RunConfig:

@@ -10,9 +10,12 @@ set; no model twice) and writes into ``out``::
     tables/table6.{md,csv,tex}   last layer: conditions x models, mean +- std, and the Delta row
     tables/best_layers.{md,csv,tex}    argmax of full accuracy and argmax of Delta per model
     tables/linear_vs_mlp.{md,csv,tex}  both probes at the last layer (when the MLP ran)
-    run.json                     this report's config, inputs and versions
+    run.json                     ``kind: "probe report"``, this report's config, inputs, versions
 
 Markdown and LaTeX tables show percentages; the CSV tables hold the same numbers unformatted.
+The sweeps' CSVs are verified as they are read (:func:`~probing.results.load_sweep`) and checked
+to hold every row the sweeps ran (:func:`~probing.results.check_complete`) before the report
+folder is opened (:func:`affprobe.runfolder.output_folder`).
 
 Example:
     >>> display, numbers = table6(sweep_result)
@@ -34,14 +37,17 @@ import numpy as np
 import pandas as pd
 
 from affprobe.figures import save_figure
-from affprobe.io import write_run_info, write_text
+from affprobe.io import write_text
+from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
 from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
-from probing.results import SweepResult, load_sweep
+from probing.results import SweepResult, check_complete, load_sweep
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS
 
 DELTA_LABEL = "Delta (full - instruction_only)"
+#: The ``run.json`` kind of a report folder: the command that makes it.
+REPORT_KIND = "probe report"
 
 
 def _pct(mean: float, std: float | None = None) -> str:
@@ -275,13 +281,30 @@ def report(
         The path of ``REPORT.md``.
     """
     config = (config or ReportConfig()).validate()
-    probe = config.probe
     tables = load_sweep(source)
-    if probe not in tables.probes:
+    check_report_source(tables, config)
+    with output_folder(out, REPORT_KIND) as folder:
+        folders = [None if f is None else str(f) for f in tables.folders]
+        mark_folder(folder, REPORT_KIND, config, results=folders, **provenance)
+        return write_report(tables, folder, config)
+
+
+def check_report_source(tables: SweepResult, config: ReportConfig) -> None:
+    """The sweeps can be reported: complete tables (:func:`~probing.results.check_complete`)
+    holding the probe of Fig. 5 and Tab. 6."""
+    check_complete(tables)
+    if config.probe not in tables.probes:
         where = ", ".join("in memory" if f is None else str(f) for f in tables.folders)
-        raise ValueError(f"no {probe!r} probe in {where}: {tables.probes}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+        raise ValueError(f"no {config.probe!r} probe in {where}: {tables.probes}")
+
+
+def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
+    """Write the plots, tables and ``REPORT.md`` into ``out``, a folder its command opened
+    (:func:`report`, or ``probe run`` for its own folder). Returns the path of ``REPORT.md``."""
+    for folder in (out, out / "tables"):
+        if folder.is_dir():
+            remove_temporaries(folder)
+    probe = config.probe
     models = tables.models
     figures = []
     for p in [probe] + [q for q in tables.probes if q != probe]:
@@ -339,7 +362,4 @@ def report(
         "(`results.csv`, `summary.csv`, `delta.csv`) are in the folders listed above.",
         "",
     ]
-    write_text(out / "REPORT.md", "\n".join(md))
-    folders = [None if f is None else str(f) for f in tables.folders]
-    write_run_info(out, config, results=folders, **provenance)
-    return out / "REPORT.md"
+    return write_text(out / "REPORT.md", "\n".join(md))

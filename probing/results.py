@@ -12,12 +12,17 @@ A sweep folder holds:
                  n_permutations, seed_<s>...``: Delta = acc(full) - acc(instruction_only) per
                  seed, a paired bootstrap 95% interval over test items and a paired permutation
                  p-value (:mod:`probing.stats`).
-``run.json``     the config, the stores (model, path, hashes), class ids, split sizes and the
-                 iterations each fit ran (L-BFGS steps or MLP epochs, mean and max).
+``run.json``     ``kind: "probe sweep"``, the config, the stores (model, path, hashes), what was
+                 swept (``swept``: model, condition, probe and layers), class ids, split sizes,
+                 the iterations each fit ran (L-BFGS steps or MLP epochs, mean and max), and the
+                 size and SHA-256 of each CSV (``tables``), written last.
 
 Numbers are written as ``%.8g``, so the same stores, config and seeds give byte-identical CSVs.
 A :class:`SweepResult` holds the tables exactly as written (and as :func:`load_sweep` reads
 them back), so a report made from the one equals a report made from the other.
+:func:`load_sweep` refuses a folder whose CSVs differ from the sizes and digests its ``run.json``
+records (truncated, damaged, altered, or from an unfinished sweep), and :func:`check_complete`
+a result missing rows of anything its run record says was swept.
 
 Example:
     >>> again = load_sweep(sweep_result.out)
@@ -28,7 +33,6 @@ Example:
 from __future__ import annotations
 
 import io
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -38,15 +42,21 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from affprobe.io import write_json, write_text
+from affprobe.errors import CorruptFileError
+from affprobe.io import atomic_path, read_json, write_json
+from affprobe.runfolder import RUN_FILE
 from probing.stats import mean_std, paired_bootstrap_ci, paired_permutation_pvalue
-from probing.store import SAMPLE_SET_KEYS
+from probing.store import SAMPLE_SET_KEYS, check_record, data_record
 
 RESULT_COLUMNS: tuple[str, ...] = (
     "model", "condition", "layer", "probe", "seed", "metric", "value"
 )
 DELTA_CONDITIONS: tuple[str, str] = ("full", "instruction_only")
 TABLES: tuple[str, ...] = ("results", "summary", "delta")
+#: The ``run.json`` kind of a sweep folder: the command that makes it.
+SWEEP_KIND = "probe sweep"
+#: What a sweep's run record must hold for a report: key -> type.
+_RECORD = {"config": dict, "stores": list, "swept": list, "tables": dict}
 
 
 @dataclass
@@ -141,27 +151,113 @@ def csv_text(frame: pd.DataFrame) -> str:
 def as_written(
     tables: dict[str, pd.DataFrame], run: dict[str, Any], out: str | os.PathLike[str] | None
 ) -> SweepResult:
-    """The result of a sweep's tables as their CSVs hold them, written into ``out`` if given."""
-    texts = {name: csv_text(tables[name]) for name in TABLES}
+    """The result of a sweep's tables as their CSVs hold them, written into ``out`` if given
+    (the CSVs, then ``run.json`` with their sizes and digests)."""
+    data = {f"{name}.csv": csv_text(tables[name]).encode("utf-8") for name in TABLES}
+    run = {**run, "tables": {file: data_record(payload) for file, payload in data.items()}}
     folder = None
     if out is not None:
         folder = Path(out)
-        folder.mkdir(parents=True, exist_ok=True)
-        for name, text in texts.items():
-            write_text(folder / f"{name}.csv", text)
-        write_json(folder / "run.json", run)
-    frames = {name: pd.read_csv(io.StringIO(text)) for name, text in texts.items()}
+        for file, payload in data.items():
+            with atomic_path(folder / file) as tmp:
+                tmp.write_bytes(payload)
+        write_json(folder / RUN_FILE, run)
+    frames = {name: pd.read_csv(io.BytesIO(data[f"{name}.csv"])) for name in TABLES}
     return SweepResult(**frames, runs=[run], folders=[folder])
+
+
+def _rerun(folder: Path) -> str:
+    return f"run `probe sweep` again with --out {folder}"
+
+
+def _check_run_record(run: Any, file: Path) -> None:
+    """A sweep's run record has what a report reads, or one error names what it lacks."""
+    folder = file.parent
+    if not isinstance(run, dict) or run.get("kind") != SWEEP_KIND:
+        owner = run.get("kind") if isinstance(run, dict) else None
+        made = f"was made by `{owner}`" if owner else "was not made by `probe sweep`"
+        raise ValueError(f"{folder} is not a sweep folder: its {RUN_FILE} {made}; pass a folder "
+                         "that `probe sweep` wrote")
+    if "tables" not in run:
+        raise CorruptFileError(f"{file} records no finished tables: the sweep writing {folder} "
+                               f"did not finish; {_rerun(folder)}")
+    for key, kind in _RECORD.items():
+        if not isinstance(run.get(key), kind):
+            raise CorruptFileError(f"{file}: {key!r} is missing or not a JSON {kind.__name__}; "
+                                   f"{_rerun(folder)}")
+    needs = {"config": ("split", "seeds", "probes"), "stores": ("model", "path"),
+             "swept": ("model", "condition", "probe", "layers")}
+    for key, fields in needs.items():
+        items = [run[key]] if key == "config" else run[key]
+        for i, item in enumerate(items):
+            lacking = [f for f in fields if not isinstance(item, dict) or f not in item]
+            if lacking:
+                where = key if key == "config" else f"{key}[{i}]"
+                raise CorruptFileError(f"{file}: {where} lacks {', '.join(map(repr, lacking))}; "
+                                       f"{_rerun(folder)}")
 
 
 def _read_folder(folder: Path) -> SweepResult:
-    for name in (*TABLES, "run"):
-        file = folder / (f"{name}.json" if name == "run" else f"{name}.csv")
+    """A sweep folder's tables, each checked against the size and digest ``run.json`` records."""
+    run_file = folder / RUN_FILE
+    if not run_file.exists():
+        raise FileNotFoundError(f"{run_file} is missing: {folder} is not a sweep output folder")
+    run = read_json(run_file, fix=_rerun(folder))
+    _check_run_record(run, run_file)
+    frames = {}
+    for name in TABLES:
+        file = folder / f"{name}.csv"
         if not file.exists():
-            raise FileNotFoundError(f"{file} is missing: {folder} is not a sweep output folder")
-    frames = {name: pd.read_csv(folder / f"{name}.csv") for name in TABLES}
-    run = json.loads((folder / "run.json").read_text(encoding="utf-8"))
+            raise FileNotFoundError(f"{file} is missing; {_rerun(folder)}")
+        data = file.read_bytes()
+        expected = run["tables"].get(file.name, {})
+        check_record(file, data_record(data), expected, run_file, _rerun(folder))
+        frames[name] = pd.read_csv(io.BytesIO(data))
     return SweepResult(**frames, runs=[run], folders=[folder])
+
+
+def check_complete(result: SweepResult) -> None:
+    """Refuse a result missing rows of what its run records say was swept: every (model,
+    condition, probe, layer) needs each seed's accuracy in ``results``, its ``summary`` row, and
+    (when ``full`` and ``instruction_only`` were both swept) its ``delta`` row."""
+
+    def keys(frame: pd.DataFrame, columns: Sequence[str], accuracy: bool = True) -> set[tuple]:
+        if accuracy:
+            frame = frame[frame["metric"] == "accuracy"]
+        rows = frame.loc[:, list(columns)].itertuples(index=False)
+        return {tuple(str(v) for v in row) for row in rows}
+
+    have = {
+        "results": keys(result.results, ("model", "condition", "probe", "layer", "seed")),
+        "summary": keys(result.summary, ("model", "condition", "probe", "layer")),
+        "delta": keys(result.delta, ("model", "probe", "layer"), accuracy=False),
+    }
+    for run, folder in zip(result.runs, result.folders, strict=True):
+        swept = run.get("swept")
+        if swept is None:
+            continue
+        seeds = run["config"]["seeds"]
+        want: dict[str, set[tuple]] = {name: set() for name in TABLES}
+        conditions: dict[tuple[str, str], set[str]] = {}
+        for entry in swept:
+            model, condition, probe = (str(entry[k]) for k in ("model", "condition", "probe"))
+            conditions.setdefault((model, probe), set()).add(condition)
+            for layer in map(str, entry["layers"]):
+                want["summary"].add((model, condition, probe, layer))
+                want["results"] |= {(model, condition, probe, layer, str(s)) for s in seeds}
+        for entry in swept:
+            model, probe = str(entry["model"]), str(entry["probe"])
+            if set(DELTA_CONDITIONS) <= conditions[(model, probe)]:
+                want["delta"] |= {(model, probe, str(layer)) for layer in entry["layers"]}
+        for name in TABLES:
+            missing = sorted(want[name] - have[name])
+            if missing:
+                where = f"{_where(folder)}/{name}.csv" if folder else f"the {name} table"
+                raise CorruptFileError(
+                    f"{where} lacks {len(missing)} of the rows its sweep ran (first: "
+                    f"{', '.join(missing[0])}); "
+                    + (_rerun(folder) if folder else "run the sweep again")
+                )
 
 
 def _where(folder: Path | None) -> str:

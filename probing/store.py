@@ -7,7 +7,9 @@ index order. ``docs/store-format.md`` describes every field and how to read a st
 package.
 
 ``probe extract`` writes stores without holding a condition's tensor in memory: chunk files are
-memory-mapped (:func:`memmap_states`) and streamed into the final files (:func:`write_states`).
+memory-mapped (:func:`memmap_states`) and streamed into the final files (:func:`write_states`),
+whose size and SHA-256 are computed while they are written and recorded in the manifest
+(``files``). :meth:`Store.verify` checks them before a sweep reads the states.
 
 Example:
     >>> store = open_store(tiny_store.path)
@@ -19,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import struct
@@ -30,8 +33,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from affprobe.io import atomic_path, write_json
+from affprobe.errors import CorruptFileError
+from affprobe.io import atomic_path, read_json, write_json
 from probing.samples import check_condition
+
+#: The ``run.json`` kind of a store folder: the command that makes it.
+STORE_KIND = "probe extract"
 
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
@@ -48,6 +55,68 @@ OPTIONAL_INDEX_COLUMNS: tuple[str, ...] = ("mismatched_image_path",)
 #: Manifest keys naming the sample set: stores swept (or reported) together must agree on them.
 SAMPLE_SET_KEYS: tuple[str, ...] = ("prompt_set_hash", "image_set_hash")
 STATES_KEY = "states"
+#: Manifest key: ``{file name: {"bytes": size, "sha256": hex digest}}`` of the index and states.
+FILES_KEY = "files"
+INDEX_FILE = "index.csv"
+MANIFEST_FILE = "manifest.json"
+_BLOCK = 1 << 20
+_REEXTRACT = "run the same `probe extract` again with --no-resume to re-extract the store"
+
+
+class Digest:
+    """Size and SHA-256 of bytes seen in order: ``update(block)``, then :meth:`record`."""
+
+    def __init__(self) -> None:
+        self._hash = hashlib.sha256()
+        self.size = 0
+
+    def update(self, data: bytes | np.ndarray) -> None:
+        self._hash.update(data)
+        self.size += len(data)
+
+    def record(self) -> dict[str, Any]:
+        """The manifest entry: ``{"bytes": size, "sha256": hex digest}``."""
+        return {"bytes": self.size, "sha256": self._hash.hexdigest()}
+
+
+def data_record(data: bytes) -> dict[str, Any]:
+    """``{"bytes", "sha256"}`` of bytes about to be written."""
+    digest = Digest()
+    digest.update(data)
+    return digest.record()
+
+
+def file_record(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``{"bytes", "sha256"}`` of a file, read in 1-MiB blocks."""
+    digest = Digest()
+    with open(path, "rb") as fh:
+        while block := fh.read(_BLOCK):
+            digest.update(block)
+    return digest.record()
+
+
+def _fix(name: str) -> str:
+    """What to do about a damaged store file."""
+    if name.endswith(".safetensors"):
+        return ("delete it and run the same `probe extract` again: it recomputes that condition "
+                "alone")
+    return _REEXTRACT
+
+
+def check_record(path: Path, actual: Mapping[str, Any], expected: Mapping[str, Any],
+                 recorded_in: Path, fix: str) -> None:
+    """Refuse ``path`` unless its ``actual`` size (and SHA-256, if given) are the ``expected``
+    ones that ``recorded_in`` records; the error names the file and ``fix``."""
+    if actual["bytes"] != expected.get("bytes"):
+        raise CorruptFileError(
+            f"{path} holds {actual['bytes']} bytes, {recorded_in} records {expected.get('bytes')}: "
+            f"the file is truncated or damaged; {fix}"
+        )
+    if "sha256" in actual and actual["sha256"] != expected.get("sha256"):
+        raise CorruptFileError(
+            f"{path}: its SHA-256 differs from the one {recorded_in} records: the file is damaged "
+            f"or was altered; {fix}"
+        )
 
 
 @dataclass
@@ -66,31 +135,61 @@ class Store:
     def model(self) -> str:
         return str(self.manifest["model"])
 
-    def states(self, condition: str) -> np.ndarray:
-        """The ``[N, L+1, d]`` states of one condition, as stored (float32 or float16)."""
-        from safetensors.numpy import load_file
-
+    def states_file(self, condition: str) -> Path:
+        """The file holding one condition's states (an error if the store has none)."""
         check_condition(condition)
         file = self.path / f"{condition}.safetensors"
         if not file.exists():
             raise FileNotFoundError(
                 f"{file}: no states for condition {condition!r}; this store has {self.conditions}"
             )
-        return load_file(file)[STATES_KEY]
+        return file
+
+    def states(self, condition: str) -> np.ndarray:
+        """The ``[N, L+1, d]`` states of one condition, as stored (float32 or float16)."""
+        return np.array(memmap_states(self.states_file(condition)))
+
+    def verify(self, conditions: Iterable[str] | None = None) -> None:
+        """Check the index and the states files of ``conditions`` (default: all) against the
+        sizes and SHA-256 digests the manifest records; a store whose manifest records none (one
+        written by another tool) gets the structural check of :func:`memmap_states` only.
+
+        Raises ``CorruptFileError`` naming the first damaged file and what to do.
+        """
+        names = [INDEX_FILE] + [f"{c}.safetensors" for c in (conditions or self.conditions)]
+        records = self.manifest.get(FILES_KEY) or {}
+        for name in names:
+            if name in records:
+                check_record(self.path / name, file_record(self.path / name), records[name],
+                             self.path / MANIFEST_FILE, _fix(name))
+            elif name.endswith(".safetensors"):
+                memmap_states(self.path / name)
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
-    """Open a store folder, checking that its manifest and index are present and consistent."""
+    """Open a store folder: its manifest and index must be present and readable, and every file
+    the manifest records must have the recorded size (a cheap check; :meth:`Store.verify` also
+    compares the digests)."""
     path = Path(path)
-    manifest_file, index_file = path / "manifest.json", path / "index.csv"
+    manifest_file, index_file = path / MANIFEST_FILE, path / INDEX_FILE
     for file in (manifest_file, index_file):
         if not file.exists():
             raise FileNotFoundError(f"{file} is missing: {path} is not a complete activation store")
+    manifest = read_json(manifest_file, fix=_REEXTRACT)
+    if not isinstance(manifest, dict) or "model" not in manifest or not isinstance(
+            manifest.get("conditions"), list):
+        raise CorruptFileError(f"{manifest_file}: expected a JSON object naming the model and "
+                               f"its conditions; {_REEXTRACT}")
+    records = manifest.get(FILES_KEY) or {}
+    for name, record in records.items():
+        if (path / name).exists():
+            size = {"bytes": (path / name).stat().st_size}
+            check_record(path / name, size, record, manifest_file, _fix(name))
     try:
-        manifest = json.loads(manifest_file.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{manifest_file}: not valid JSON ({err})") from None
-    index = pd.read_csv(index_file, keep_default_na=False)
+        index = pd.read_csv(index_file, keep_default_na=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise CorruptFileError(f"{index_file}: not a readable CSV file ({err}); "
+                               f"{_REEXTRACT}") from None
     missing = [c for c in INDEX_COLUMNS if c not in index.columns]
     if missing:
         raise ValueError(f"{index_file}: missing columns {missing}; expected {list(INDEX_COLUMNS)}")
@@ -105,10 +204,9 @@ def save_store(
 ) -> Store:
     """Write a complete store at once (each file atomically). Used for small or synthetic stores.
 
-    ``manifest`` must name at least ``model``; ``conditions`` is filled from ``states``.
+    ``manifest`` must name at least ``model``; ``conditions`` and ``files`` (sizes and digests)
+    are filled from ``states`` and ``index``.
     """
-    from safetensors.numpy import save_file
-
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     n = len(index)
@@ -118,12 +216,13 @@ def save_store(
             raise ValueError(
                 f"states[{condition!r}] has shape {array.shape}; expected [N={n}, L+1, d]"
             )
-        with atomic_path(path / f"{condition}.safetensors") as tmp:
-            save_file({STATES_KEY: np.ascontiguousarray(array)}, str(tmp))
-    with atomic_path(path / "index.csv") as tmp:
-        index.loc[:, list(INDEX_COLUMNS)].to_csv(tmp, index=False)
-    full_manifest = {"conditions": list(states), **dict(manifest)}
-    write_json(path / "manifest.json", full_manifest)
+    files = {}
+    for condition, array in states.items():
+        name = f"{condition}.safetensors"
+        files[name] = write_states(path / name, [array], array.shape, array.dtype)
+    files[INDEX_FILE] = write_index(path / INDEX_FILE, index.loc[:, list(INDEX_COLUMNS)])
+    full_manifest = {"conditions": list(states), **dict(manifest), FILES_KEY: files}
+    write_json(path / MANIFEST_FILE, full_manifest)
     return open_store(path)
 
 
@@ -159,36 +258,48 @@ def write_states(
 
     ``blocks`` yields arrays of shape ``[k, *shape[1:]]`` whose rows, concatenated, are the
     tensor. The file is the one ``safetensors.numpy.save_file`` writes, built without holding the
-    tensor in memory, and appears atomically.
+    tensor in memory, and appears atomically. Returns its manifest entry (``{"bytes",
+    "sha256"}``), computed from the bytes as they are written.
     """
     dtype = np.dtype(dtype)
     header = _states_header(tuple(shape), dtype, metadata)
+    digest = Digest()
     rows = 0
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        fh.write(header)
+
+        def write(data: bytes | np.ndarray) -> None:
+            fh.write(data)
+            digest.update(data)
+
+        write(header)
         for block in blocks:
             if block.dtype != dtype or tuple(block.shape[1:]) != tuple(shape[1:]):
                 raise ValueError(
                     f"{path}: block of dtype {block.dtype} and shape {block.shape} does not fit "
                     f"states of dtype {dtype} and shape {tuple(shape)}"
                 )
-            fh.write(np.ascontiguousarray(block).tobytes())
+            write(np.ascontiguousarray(block).reshape(-1).view(np.uint8))
             rows += block.shape[0]
         if rows != shape[0]:
             raise ValueError(f"{path}: got {rows} rows, expected {shape[0]}")
-    return Path(path)
+    return digest.record()
 
 
 def _read_header(path: Path) -> tuple[dict[str, Any], int]:
     with open(path, "rb") as fh:
         raw = fh.read(8)
         if len(raw) < 8:
-            raise ValueError(f"{path}: not a safetensors file (truncated)")
+            raise CorruptFileError(f"{path}: not a safetensors file (truncated); {_fix(path.name)}")
         (length,) = struct.unpack("<Q", raw)
         try:
-            return json.loads(fh.read(length)), 8 + length
+            header = json.loads(fh.read(min(length, 100_000_000)))
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path}: not a safetensors file ({err})") from None
+            raise CorruptFileError(
+                f"{path}: not a safetensors file ({err}); {_fix(path.name)}"
+            ) from None
+    if not isinstance(header, dict):
+        raise CorruptFileError(f"{path}: not a safetensors file; {_fix(path.name)}")
+    return header, 8 + length
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
@@ -203,23 +314,34 @@ def memmap_states(path: str | os.PathLike[str], mode: str = "r") -> np.ndarray:
     path = Path(path)
     header, data_start = _read_header(path)
     info = header.get(STATES_KEY)
-    if info is None or info.get("dtype") not in _NUMPY_DTYPES:
-        raise ValueError(f"{path}: no float32/float16 tensor {STATES_KEY!r}")
-    return np.memmap(
-        path,
-        dtype=np.dtype(_NUMPY_DTYPES[info["dtype"]]),
-        mode=mode,
-        offset=data_start + int(info["data_offsets"][0]),
-        shape=tuple(info["shape"]),
-    )
+    if not isinstance(info, dict) or info.get("dtype") not in _NUMPY_DTYPES:
+        raise CorruptFileError(
+            f"{path}: no float32/float16 tensor {STATES_KEY!r}; {_fix(path.name)}"
+        )
+    dtype = np.dtype(_NUMPY_DTYPES[info["dtype"]])
+    try:
+        shape = tuple(int(x) for x in info["shape"])
+        begin, end = (int(x) for x in info["data_offsets"])
+    except (KeyError, TypeError, ValueError):
+        raise CorruptFileError(f"{path}: a malformed safetensors header; "
+                               f"{_fix(path.name)}") from None
+    size, needed = path.stat().st_size, data_start + end
+    if end - begin != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize or size != needed:
+        raise CorruptFileError(
+            f"{path} holds {size} bytes, its header describes {needed}: the file is truncated "
+            f"or damaged; {_fix(path.name)}"
+        )
+    return np.memmap(path, dtype=dtype, mode=mode, offset=data_start + begin, shape=shape)
 
 
-def write_index(path: str | os.PathLike[str], index: pd.DataFrame) -> Path:
-    """Write ``index.csv`` atomically: the required columns, then any optional ones present."""
+def write_index(path: str | os.PathLike[str], index: pd.DataFrame) -> dict[str, Any]:
+    """Write ``index.csv`` atomically: the required columns, then any optional ones present.
+    Returns its manifest entry (``{"bytes", "sha256"}``)."""
     columns = list(INDEX_COLUMNS) + [c for c in OPTIONAL_INDEX_COLUMNS if c in index.columns]
     missing = [c for c in INDEX_COLUMNS if c not in index.columns]
     if missing:
         raise ValueError(f"index is missing columns {missing}")
+    data = index.loc[:, columns].to_csv(index=False, lineterminator="\n").encode("utf-8")
     with atomic_path(path) as tmp:
-        index.loc[:, columns].to_csv(tmp, index=False)
-    return Path(path)
+        tmp.write_bytes(data)
+    return data_record(data)

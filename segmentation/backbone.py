@@ -25,7 +25,8 @@ import torch
 from torch import nn
 
 from affprobe.checkpoints import resolve_checkpoint
-from affprobe.io import cache_dir
+from affprobe.errors import CorruptFileError
+from affprobe.io import cache_dir, read_json
 from segmentation.config import BACKBONE_BLOCKS, BACKBONE_PATCH_SIZE, BACKBONES, DEFAULT_TAPS
 
 #: ImageNet statistics, as in the DINOv2 image processor.
@@ -63,6 +64,7 @@ def tiny_backbone_dir() -> Path:
     target = cache_dir() / "models" / "dinov2-tiny"
     if (target / "config.json").is_file():
         return target
+    from safetensors.torch import save_file
     from transformers import Dinov2WithRegistersConfig, Dinov2WithRegistersModel
 
     with torch.random.fork_rng(devices=[]):
@@ -71,8 +73,9 @@ def tiny_backbone_dir() -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".dinov2-tiny.", dir=target.parent))
     try:
-        with _quiet_transformers():
-            model.save_pretrained(tmp)
+        # Not save_pretrained: under torchrun it writes nothing on the ranks other than 0.
+        model.config.to_json_file(tmp / "config.json")
+        save_file(model.state_dict(), str(tmp / "model.safetensors"), metadata={"format": "pt"})
         try:
             os.rename(tmp, target)
         except OSError:  # another process built it first
@@ -159,8 +162,21 @@ def load_backbone(
     from transformers import Dinov2WithRegistersModel
 
     folder = resolve_backbone(name_or_path, allow_download=allow_download)
-    with _quiet_transformers():
-        model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
+    fix = ("delete the folder; it is rebuilt on the next use" if name_or_path == "tiny"
+           else "restore the backbone's checkpoint folder")
+    read_json(folder / "config.json", fix=fix)  # a missing or corrupt config, named
+    try:
+        with _quiet_transformers():
+            model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
+    except Exception as err:  # safetensors' own error type, or transformers' OSError
+        if type(err).__name__ != "SafetensorError" and not (
+                isinstance(err, OSError) and err.errno is None):
+            raise
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        weights = folder / "model.safetensors"
+        where = weights if weights.is_file() else folder
+        raise CorruptFileError(f"{where}: cannot load the DINOv2 backbone ({reason}); {fix}"
+                               ) from None
     return FrozenDinov2(model, taps)
 
 

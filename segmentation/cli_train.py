@@ -75,10 +75,11 @@ def train_config(spec: ConfigSpec, args: argparse.Namespace) -> TrainConfig:
 
     base = TrainConfig()
     if args.resume is True:
-        info_path = Path(args.out) / "run.json"
-        if not info_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: {info_path} is missing")
-        base = read_run_config(args.out)[0]
+        out = Path(args.out)
+        if not out.is_dir():
+            raise FileNotFoundError(f"nothing to resume: {out} does not exist")
+        if (out / "run.json").is_file():  # else the run never started: the flags given count
+            base = read_run_config(out)[0]
     filled = argparse.Namespace(**vars(args))
     for leaf in spec.leaves:
         if getattr(args, leaf.dest) is _NOT_GIVEN:
@@ -103,7 +104,8 @@ def _normals(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    from affprobe.io import atomic_path, write_run_info
+    from affprobe.io import atomic_path
+    from affprobe.runfolder import mark_folder
     from affprobe.umd import KINECT_V1, read_depth
     from segmentation.normals import (
         neighbour_consistency_deg,
@@ -111,6 +113,7 @@ def _normals(args: argparse.Namespace) -> int:
         normals_to_rgb,
         parse_intrinsics,
     )
+    from segmentation.outputs import NORMALS, open_output
 
     config = config_from_arguments(args.spec, args)
     config.validate()
@@ -118,13 +121,13 @@ def _normals(args: argparse.Namespace) -> int:
     depth_path = Path(args.depth)
     depth = read_depth(depth_path)
     normals, valid = normals_from_depth(depth, intrinsics, config.median, config.max_jump)
-    out = Path(args.out)
     stem = depth_path.name.removesuffix(".png").removesuffix("_depth")
-    with atomic_path(out / f"{stem}_normals.png") as tmp:
-        Image.fromarray(normals_to_rgb(normals)).save(tmp, format="PNG")
-    with atomic_path(out / f"{stem}_normals.npy") as tmp, open(tmp, "wb") as fh:
-        np.save(fh, normals)
-    write_run_info(out, config, depth=str(depth_path), intrinsics_used=intrinsics)
+    with open_output(args.out, NORMALS) as out:
+        mark_folder(out, NORMALS, config, depth=str(depth_path), intrinsics_used=intrinsics)
+        with atomic_path(out / f"{stem}_normals.png") as tmp:
+            Image.fromarray(normals_to_rgb(normals)).save(tmp, format="PNG")
+        with atomic_path(out / f"{stem}_normals.npy") as tmp, open(tmp, "wb") as fh:
+            np.save(fh, normals)
     print(
         f"{out / (stem + '_normals.png')}: {valid.mean():.1%} of pixels have a normal; "
         f"neighbour consistency {neighbour_consistency_deg(normals, valid):.2f} deg"

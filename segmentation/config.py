@@ -289,6 +289,7 @@ class TrainConfig(DataConfig, ModelConfig):
     num_workers: int = option(2, help="data-loading worker processes")
     device: str = option("auto", help="auto, cpu, cuda or cuda:N")
     amp: bool = option(True, help="bf16 autocast on CUDA")
+    curves: bool = option(True, help="draw curves.png (Fig. 2) after every epoch")
     resume: bool = option(False, help="continue the run in --out (flags not given keep the "
                                       "run's values)")
 

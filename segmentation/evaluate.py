@@ -13,12 +13,17 @@ Outputs of an evaluation folder:
 * ``summary.json``: mean Jaccard and F^w_beta, per-class values, normal metrics when present;
 * ``normals_per_tool.csv`` (checkpoints predicting normals);
 * ``pred/`` and ``gt/`` label PNGs and ``examples/`` (Fig. 4 material) for checkpoints;
-* ``run.json``: the config and library versions.
+* ``run.json``: kind ``segment eval``, the config and library versions.
+
+The folder is opened with :func:`segmentation.outputs.open_output` (owned by ``segment eval``,
+locked, checked for writability before the model loads) and marked before anything else is
+written; a redo removes the previous outputs first, and ``summary.json`` is written last, so a
+folder with a ``summary.json`` holds a complete evaluation.
 
 Example:
     >>> result = evaluate_checkpoint(seg_run, synth_root, seg_out / "eval", split="val")
-    >>> result.summary["images"], sorted(p.name for p in result.out_dir.iterdir())[:4]
-    (4, ['examples', 'gt', 'normals_per_tool.csv', 'per_class.csv'])
+    >>> result.summary["images"], sorted(p.name for p in result.out_dir.iterdir())[:5]
+    (4, ['.affprobe.lock', 'examples', 'gt', 'normals_per_tool.csv', 'per_class.csv'])
     >>> again = evaluate_folders(result.out_dir / "pred", result.out_dir / "gt", progress=False)
     >>> again.summary["jaccard"] == result.summary["jaccard"]
     True
@@ -26,10 +31,12 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,10 +44,12 @@ from typing import Any
 import numpy as np
 
 from affprobe.device import resolve_device
-from affprobe.io import atomic_path, write_json, write_run_info, write_text
+from affprobe.io import atomic_path, write_json, write_text
+from affprobe.runfolder import mark_folder
 from affprobe.tables import Table
 from segmentation.collapse import collapse
 from segmentation.config import EvalConfig, configure
+from segmentation.outputs import EVAL, open_output
 from segmentation.palette import colorize_labels, colorize_normals
 from segmentation.scoring import NormalScorer, SegmentationScorer, check_label_map
 
@@ -54,6 +63,12 @@ class EvalResult:
     per_image: list[dict[str, Any]]
     normals_per_tool: list[dict[str, Any]] = field(default_factory=list)
     out_dir: Path | None = None
+
+
+#: The files and folders an evaluation writes (removed first when a folder is evaluated again).
+OUTPUT_FILES = ("per_image.csv", "per_class.csv", "per_class.md", "normals_per_tool.csv",
+                "summary.json")
+CHECKPOINT_FOLDERS = ("pred", "gt", "examples")
 
 
 # --- label PNGs -----------------------------------------------------------------------------
@@ -156,11 +171,11 @@ def per_class_markdown(per_class: list[dict[str, Any]], summary: dict[str, Any])
 def write_outputs(
     out_dir: str | os.PathLike[str],
     scorer: SegmentationScorer,
-    config: EvalConfig,
     normals: NormalScorer | None = None,
     **extra: Any,
 ) -> EvalResult:
-    """Write the CSV, Markdown and JSON outputs of an evaluation; return the result."""
+    """Write the CSV, Markdown and JSON outputs of an evaluation (``summary.json`` last);
+    return the result."""
     result = collect(scorer, normals, **extra)
     out = Path(out_dir)
     write_text(out / "per_image.csv", _csv_text(result.per_image))
@@ -169,9 +184,17 @@ def write_outputs(
     if normals is not None:
         write_text(out / "normals_per_tool.csv", _csv_text(result.normals_per_tool))
     write_json(out / "summary.json", result.summary)
-    write_run_info(out, config, **extra)
     result.out_dir = out
     return result
+
+
+def _start(out: Path, config: EvalConfig, folders: tuple[str, ...] = (), **extra: Any) -> None:
+    """Mark an (open) evaluation folder and remove the outputs of an earlier evaluation."""
+    mark_folder(out, EVAL, config, **extra)
+    for name in OUTPUT_FILES:
+        (out / name).unlink(missing_ok=True)
+    for name in folders:
+        shutil.rmtree(out / name, ignore_errors=True)
 
 
 def collect(
@@ -213,19 +236,21 @@ def evaluate_folders(
     pairs = pair_label_folders(pred_dir, gt_dir)
     if config.limit is not None:
         pairs = pairs[: config.limit]
-    scorer = SegmentationScorer(beta2=config.beta2)
-    for name, pred_path, gt_path in tqdm(pairs, desc="scoring", disable=not config.progress):
-        pred, gt = read_label_png(pred_path), read_label_png(gt_path)
-        if pred.shape != gt.shape:
-            raise ValueError(
-                f"{name}: prediction {pred_path} is {pred.shape[1]}x{pred.shape[0]} but ground "
-                f"truth {gt_path} is {gt.shape[1]}x{gt.shape[0]} (width x height)"
-            )
-        scorer.add(name, pred, gt)
     extra = {"pred_dir": str(pred_dir), "gt_dir": str(gt_dir)}
-    if out_dir is None:
-        return collect(scorer, **extra)
-    return write_outputs(out_dir, scorer, config, **extra)
+    folder = contextlib.nullcontext() if out_dir is None else open_output(out_dir, EVAL)
+    with folder as out:
+        if out is not None:
+            _start(out, config, **extra)
+        scorer = SegmentationScorer(beta2=config.beta2)
+        for name, pred_path, gt_path in tqdm(pairs, desc="scoring", disable=not config.progress):
+            pred, gt = read_label_png(pred_path), read_label_png(gt_path)
+            if pred.shape != gt.shape:
+                raise ValueError(
+                    f"{name}: prediction {pred_path} is {pred.shape[1]}x{pred.shape[0]} but "
+                    f"ground truth {gt_path} is {gt.shape[1]}x{gt.shape[0]} (width x height)"
+                )
+            scorer.add(name, pred, gt)
+        return collect(scorer, **extra) if out is None else write_outputs(out, scorer, **extra)
 
 
 # --- a checkpoint end to end ----------------------------------------------------------------
@@ -264,22 +289,44 @@ def evaluate_checkpoint(
     ``split``, ``weights``, ``device``, ...) choose what is run; ``out_dir`` defaults to
     ``<run_dir>/eval-<split>``.
     """
+    from segmentation.checkpoint import load_run, read_run_config
+
+    config = configure(EvalConfig, config, **settings)
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval-{config.split}"
+    train_config = read_run_config(run_dir)[0]
+    extra = {
+        "checkpoint": str(run_dir),
+        "weights": config.weights,
+        "arch": train_config.arch,
+        "data": str(data_dir),
+        "split": config.split,
+        "crop": train_config.crop,
+        "size": train_config.size,
+    }
+    with open_output(out, EVAL):
+        device = resolve_device(config.device)
+        model, train_config = load_run(run_dir, device, config.weights)
+        _start(out, config, CHECKPOINT_FOLDERS, **extra)
+        scorer, normal_scorer = _run_checkpoint(model, train_config, data_dir, out, config,
+                                                device)
+        return write_outputs(out, scorer, normal_scorer, **extra)
+
+
+def _run_checkpoint(
+    model: Any, train_config: Any, data_dir: str | os.PathLike[str], out: Path,
+    config: EvalConfig, device: Any,
+) -> tuple[SegmentationScorer, NormalScorer | None]:
+    """Predict a split with a run's model, writing label PNGs and examples; score them."""
     import dataclasses
 
     import torch
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from segmentation.checkpoint import load_run
     from segmentation.data import UMDSegmentationDataset
 
-    config = configure(EvalConfig, config, **settings)
-    split, which = config.split, config.weights
-    out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval-{split}"
-    device = resolve_device(config.device)
-    model, train_config = load_run(run_dir, device, which)
     data_config = dataclasses.replace(train_config, max_frames=None)
-    dataset = UMDSegmentationDataset(data_dir, split, data_config, augment=False)
+    dataset = UMDSegmentationDataset(data_dir, config.split, data_config, augment=False)
     if config.limit is not None:
         dataset.frames = dataset.frames[: config.limit]
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=0)
@@ -288,7 +335,7 @@ def evaluate_checkpoint(
     example_tools: set[str] = set()
     examples: list[tuple] = []
     with torch.inference_mode():
-        for batch in tqdm(loader, desc=f"eval {split}", disable=not config.progress):
+        for batch in tqdm(loader, desc=f"eval {config.split}", disable=not config.progress):
             outputs = model(batch["image"].to(device))
             probs = torch.sigmoid(outputs["logits"].float()).cpu()
             preds = collapse(probs, config.tau).numpy()
@@ -315,13 +362,4 @@ def evaluate_checkpoint(
                     examples.append((name, batch["image"][i], label, preds[i], pred_n))
     for example in examples:
         _save_example(out / "examples", *example)
-    extra = {
-        "checkpoint": str(run_dir),
-        "weights": which,
-        "arch": train_config.arch,
-        "data": str(data_dir),
-        "split": split,
-        "crop": train_config.crop,
-        "size": train_config.size,
-    }
-    return write_outputs(out, scorer, config, normal_scorer, **extra)
+    return scorer, normal_scorer

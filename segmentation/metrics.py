@@ -20,7 +20,6 @@ from pathlib import Path
 import torch
 
 from affprobe.distributed import DistContext
-from affprobe.io import write_text
 from affprobe.taxonomy import NUM_AFFORDANCES
 from segmentation.targets import annotated_region
 
@@ -94,19 +93,16 @@ class EpochMeter:
         return row
 
 
-def read_rows(path: Path, upto_epoch: int | None = None) -> list[dict[str, str]]:
-    """The rows of a ``metrics.csv`` as written (text), up to ``upto_epoch``; [] if absent."""
-    if not path.is_file():
-        return []
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a ``metrics.csv`` as written (text)."""
     with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
-    return [r for r in rows if upto_epoch is None or int(r["epoch"]) <= upto_epoch]
+        return list(csv.DictReader(fh))
 
 
-def write_rows(path: Path, rows: list[dict]) -> Path:
-    """Write ``metrics.csv`` (atomically)."""
+def rows_text(rows: list[dict]) -> str:
+    """The text of ``metrics.csv``: a row read back as text is written back unchanged."""
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=METRIC_COLUMNS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    return write_text(path, buffer.getvalue())
+    return buffer.getvalue()

@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,12 +30,14 @@ from typing import Any
 import numpy as np
 
 from affprobe.device import resolve_device
-from affprobe.io import atomic_path, write_json, write_run_info
+from affprobe.io import atomic_path, write_json
+from affprobe.runfolder import mark_folder
 from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES
 from affprobe.umd import KINECT_V1, UMD_HEIGHT, UMD_WIDTH, Intrinsics
 from segmentation.collapse import collapse
 from segmentation.config import DEFAULT_TAU, PredictConfig, configure
 from segmentation.grasp import GraspPacket, grasp_packets, intrinsics_tuple
+from segmentation.outputs import PREDICT, open_output
 from segmentation.palette import PALETTE
 
 #: Length of the drawn normal arrow, metres (when depth is known) or pixels (when not).
@@ -225,11 +228,11 @@ def predict_file(
     ``config`` and/or ``settings`` (:class:`PredictConfig` fields: ``tasks``, ``intrinsics``,
     ``tau``, ``device``, ``weights``) choose what is computed. With ``out_dir``: writes
     ``<stem>_overlay.png``, ``<stem>_labels.png`` (Eq. 3 label ids, 8-bit) and
-    ``<stem>_packets.json``, plus ``run.json``.
+    ``<stem>_packets.json``, plus ``run.json`` (kind ``segment predict``; the folder is opened
+    with :func:`segmentation.outputs.open_output` before the model loads).
     """
     from affprobe.umd import read_rgb
-    from segmentation.checkpoint import load_run
-    from segmentation.evaluate import write_label_png
+    from segmentation.checkpoint import load_run, read_run_config
 
     if settings.get("intrinsics") is not None:  # also an Intrinsics object or a 3x3 K
         settings["intrinsics"] = intrinsics_tuple(settings["intrinsics"])
@@ -251,30 +254,40 @@ def predict_file(
     else:
         k, source = intrinsics_tuple(config.intrinsics), "given"
     device = resolve_device(config.device)
-    model, train_config = load_run(checkpoint, device, config.weights)
-    prediction = predict_maps(model, rgb, train_config.crop, train_config.size, device)
-    packets = grasp_packets(
-        prediction.probabilities,
-        tasks,
-        depth=depth_map,
-        intrinsics=k,
-        normals=prediction.normals,
-        tau=config.tau,
-    )
-    result = PredictResult(packets, prediction, k, source)
-    if out_dir is not None:
-        out = Path(out_dir)
-        stem = Path(image).stem
-        overlay = render_overlay(rgb, prediction, packets, k, config.tau)
-        from PIL import Image
-
-        with atomic_path(out / f"{stem}_overlay.png") as tmp:
-            Image.fromarray(overlay).save(tmp, format="PNG")
-        result.files["overlay"] = out / f"{stem}_overlay.png"
-        result.files["labels"] = write_label_png(out / f"{stem}_labels.png", prediction.labels)
-        result.files["packets"] = out / f"{stem}_packets.json"
-        write_json(result.files["packets"], result.as_dict())
-        write_run_info(out, config, checkpoint=str(checkpoint), image=str(image),
-                       depth=None if depth is None else str(depth), intrinsics_used=k,
-                       classes=list(AFFORDANCES))
+    read_run_config(checkpoint)  # a missing or foreign run folder: one error, nothing created
+    folder = contextlib.nullcontext() if out_dir is None else open_output(out_dir, PREDICT)
+    with folder as out:
+        model, train_config = load_run(checkpoint, device, config.weights)
+        if out is not None:
+            mark_folder(out, PREDICT, config, checkpoint=str(checkpoint), image=str(image),
+                        depth=None if depth is None else str(depth), intrinsics_used=k,
+                        classes=list(AFFORDANCES))
+        prediction = predict_maps(model, rgb, train_config.crop, train_config.size, device)
+        packets = grasp_packets(
+            prediction.probabilities,
+            tasks,
+            depth=depth_map,
+            intrinsics=k,
+            normals=prediction.normals,
+            tau=config.tau,
+        )
+        result = PredictResult(packets, prediction, k, source)
+        if out is not None:
+            _write_files(result, rgb, Path(image).stem, out, config.tau)
     return result
+
+
+def _write_files(result: PredictResult, rgb: np.ndarray, stem: str, out: Path,
+                 tau: float) -> None:
+    """The overlay, the label map and the packets of one image, each written atomically."""
+    from PIL import Image
+
+    from segmentation.evaluate import write_label_png
+
+    overlay = render_overlay(rgb, result.prediction, result.packets, result.intrinsics, tau)
+    with atomic_path(out / f"{stem}_overlay.png") as tmp:
+        Image.fromarray(overlay).save(tmp, format="PNG")
+    result.files["overlay"] = out / f"{stem}_overlay.png"
+    result.files["labels"] = write_label_png(out / f"{stem}_labels.png", result.prediction.labels)
+    result.files["packets"] = out / f"{stem}_packets.json"
+    write_json(result.files["packets"], result.as_dict())

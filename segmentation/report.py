@@ -16,7 +16,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -26,10 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from affprobe.io import write_run_info, write_text
+from affprobe.io import read_json, write_text
+from affprobe.runfolder import mark_folder
 from affprobe.tables import Table
 from affprobe.taxonomy import AFFORDANCES
 from segmentation.config import ReportConfig, configure
+from segmentation.outputs import REPORT, open_output
 from segmentation.plots import plot_examples, plot_per_class
 from segmentation.published import PUBLISHED_PER_CLASS, PUBLISHED_TAB2, PUBLISHED_TAB4
 
@@ -67,10 +68,10 @@ def load_summary(source: EvalSource) -> dict[str, Any]:
         raise FileNotFoundError(
             f"{path} not found: pass folders written by `segment eval --out DIR`"
         )
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"corrupt summary file {path}: {err}") from None
+    summary = read_json(path, fix="evaluate the run again with `segment eval`")
+    if not isinstance(summary, dict):
+        raise ValueError(f"{path}: expected a JSON object; evaluate the run again")
+    return summary
 
 
 def load_groups(runs: Mapping[str, Sequence[EvalSource]]) -> list[RunGroup]:
@@ -162,38 +163,38 @@ def write_report(
     Returns the written paths by file name.
     """
     config = configure(ReportConfig, config, **settings)
-    out = Path(out_dir)
     groups = load_groups(runs)
     tables = {
         "tab2_main": table_main(groups),
         "tab3_per_class": table_per_class(groups),
         "tab4_normals": table_normals(groups),
     }
-    written: dict[str, Path] = {}
-    for stem, table in tables.items():
-        for kind, path in table.write(out, stem).items():
-            written[f"{stem}.{kind}"] = path
-    plot_per_class(groups, path=out / "fig3_per_class.png")
-    written["fig3_per_class.png"] = out / "fig3_per_class.png"
     folders = [_folder(d) for dirs in runs.values() for d in dirs]
     if examples_from is None:
         examples_from = next((d for d in folders if d and (d / "examples").is_dir()), None)
-    if examples_from is not None:
-        plot_examples(Path(examples_from) / "examples", config.max_examples,
-                      path=out / "fig4_examples.png")
-        written["fig4_examples.png"] = out / "fig4_examples.png"
-    markdown = "\n".join(f"**{t.caption}**\n\n{t.markdown()}" for t in tables.values())
-    if "fig4_examples.png" in written:
-        markdown += "\n![Fig. 4 style examples](fig4_examples.png)\n"
-    markdown += "\n![Fig. 3 style per-class Jaccard](fig3_per_class.png)\n"
-    written["report.md"] = write_text(out / "report.md", markdown)
-    written["run.json"] = write_run_info(
-        out,
-        config,
-        runs={label: [str(_folder(d) or "(in memory)") for d in dirs]
-              for label, dirs in runs.items()},
-        examples_from=None if examples_from is None else str(examples_from),
-    )
+    with open_output(out_dir, REPORT) as out:
+        written: dict[str, Path] = {"run.json": mark_folder(
+            out,
+            REPORT,
+            config,
+            runs={label: [str(_folder(d) or "(in memory)") for d in dirs]
+                  for label, dirs in runs.items()},
+            examples_from=None if examples_from is None else str(examples_from),
+        )}
+        for stem, table in tables.items():
+            for kind, path in table.write(out, stem).items():
+                written[f"{stem}.{kind}"] = path
+        plot_per_class(groups, path=out / "fig3_per_class.png")
+        written["fig3_per_class.png"] = out / "fig3_per_class.png"
+        if examples_from is not None:
+            plot_examples(Path(examples_from) / "examples", config.max_examples,
+                          path=out / "fig4_examples.png")
+            written["fig4_examples.png"] = out / "fig4_examples.png"
+        markdown = "\n".join(f"**{t.caption}**\n\n{t.markdown()}" for t in tables.values())
+        if "fig4_examples.png" in written:
+            markdown += "\n![Fig. 4 style examples](fig4_examples.png)\n"
+        markdown += "\n![Fig. 3 style per-class Jaccard](fig3_per_class.png)\n"
+        written["report.md"] = write_text(out / "report.md", markdown)
     return written
 
 

@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -29,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from affprobe.device import default_threads, torch_threads
-from affprobe.distributed import init_distributed
-from affprobe.io import write_json, write_run_info
+from affprobe.distributed import DistContext, init_distributed
+from affprobe.errors import AffprobeError
+from affprobe.io import read_json, write_json
+from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from probing.config import ExtractConfig
 from probing.extract.engine import StateEngine
 from probing.extract.inputs import Inputs, check_images
@@ -43,18 +46,36 @@ from probing.extract.plan import (
     plan_inputs,
     plan_record,
     prepare_partial,
+    remove_leftovers,
     store_manifest,
 )
-from probing.models import LoadedModel, ResolvedModel, load_model, resolve_model
+from probing.models import (
+    LoadedModel,
+    ResolvedModel,
+    check_checkpoint,
+    load_model,
+    resolve_model,
+)
 from probing.samples import (
     InputKey,
+    SampleProtocol,
     build_protocol,
     index_frame,
     ordered_conditions,
     pick_image_set,
     render_templates,
 )
-from probing.store import Store, open_store, write_index, write_states
+from probing.store import (
+    FILES_KEY,
+    INDEX_FILE,
+    MANIFEST_FILE,
+    STORE_KIND,
+    Store,
+    file_record,
+    open_store,
+    write_index,
+    write_states,
+)
 
 
 def extract_store(
@@ -66,6 +87,11 @@ def extract_store(
     progress: bool = True,
 ) -> Store:
     """Extract the states of every layer for every sample under ``config.conditions``.
+
+    The model's files, the settings and the images are checked first; then the store folder is
+    opened (:func:`affprobe.runfolder.output_folder`: it must be new, empty or a ``probe
+    extract`` folder, and writable) and locked for the whole run, by rank 0 under ``torchrun``,
+    and its ``run.json`` marks it as a store from the start; only then does the model load.
 
     Args:
         config: what to extract, from which model, into which store folder (``config.out``; a
@@ -80,67 +106,118 @@ def extract_store(
     """
     config.validate()
     out = Path(config.out).expanduser().resolve()
-    if resolved is None:  # fail fast, before images are rendered
+    if resolved is None:  # fail fast, before anything is written or rendered
         resolved = resolve_model(config.model, config.checkpoint, config.allow_download)
+    check_checkpoint(resolved.path, config.allow_pickle)
     picked = pick_image_set(config.images if images is None else images, config.per_category)
     protocol = build_protocol(instructions, picked, config.conditions)
     check_images(protocol.image_paths)
-
     use_cuda = config.device.startswith("cuda") or (config.device == "auto" and _cuda_available())
     ctx = init_distributed(use_cuda)
+    record = dataclasses.replace(
+        config,
+        out=str(out),
+        conditions=tuple(ordered_conditions(config.conditions)),
+        images=None if images is not None else config.images,
+    )
     try:
-        loaded = load_model(
-            resolved,
-            dtype=config.dtype,
-            device=config.device,
-            allow_download=config.allow_download,
-            allow_pickle=config.allow_pickle,
-            local_rank=ctx.local_rank,
-        )
-        manifest = store_manifest(loaded, protocol, config.pool)
-        existing = check_existing(out, manifest)
-        todo = [c for c in protocol.conditions if c not in existing or not config.resume]
-        if not todo:
-            return open_store(out)
+        with contextlib.ExitStack() as folder:
 
-        inputs = Inputs(loaded, protocol.by_id)
-        units = plan_inputs(inputs, protocol.inputs(todo), config.batch_size)
-        partial = out / PARTIAL_DIR
-        ctx.barrier()
-        if ctx.is_main:
-            prepare_partial(partial, plan_record(manifest, todo, config.batch_size, units),
-                            config.resume)
-        ctx.barrier()
+            def open_folder() -> None:
+                folder.enter_context(output_folder(out, STORE_KIND))
+                if folder_kind(out) is None:  # a new store is recognisable from the start
+                    mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
 
-        mine = [u for i, u in enumerate(units) if i % ctx.world_size == ctx.rank]
-        threads = config.threads
-        if threads is None:
-            threads = default_threads(loaded.device, loaded.hidden_size)
-        with torch_threads(threads):
-            show = progress and ctx.is_main
-            ok = _run_units(loaded, config.pool, inputs, mine, partial, manifest["dtype"], show)
-        if not ctx.all_ok(ok):
-            raise RuntimeError("extraction failed on another rank; see its error")
-        if ctx.is_main:
-            shape = (loaded.num_layers, loaded.hidden_size)
-            assemble(out, partial, units, protocol.samples, todo, shape, manifest["dtype"])
-            write_index(out / "index.csv", index_frame(protocol.samples))
-            record = dataclasses.replace(
-                config,
-                out=str(out),
-                conditions=tuple(protocol.conditions),
-                images=None if images is not None else config.images,
-            )
-            write_run_info(out, record, world_size=ctx.world_size)
-            manifest["conditions"] = ordered_conditions([*existing, *todo])
-            manifest["templates"] = render_templates(loaded.processor, manifest["conditions"])
-            manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-            write_json(out / "manifest.json", manifest)
-            shutil.rmtree(partial)
-        ctx.barrier()
-        return open_store(out)
+            _on_main(ctx, open_folder, f"opening {out}")
+            return _extract(config, record, out, ctx, protocol, resolved, progress)
     finally:
         ctx.close()
+
+
+def _on_main(ctx: DistContext, step: Callable[[], None], what: str) -> None:
+    """Run ``step`` on rank 0 alone; then every rank raises if it failed (rank 0 its error)."""
+    failure = None
+    if ctx.is_main:
+        try:
+            step()
+        except Exception as err:  # shared with the other ranks, then raised unchanged
+            failure = err
+    if not ctx.all_ok(failure is None):
+        if failure is not None:
+            raise failure
+        raise AffprobeError(f"{what} failed on rank 0; see its error")
+
+
+def _extract(
+    config: ExtractConfig,
+    record: ExtractConfig,
+    out: Path,
+    ctx: DistContext,
+    protocol: SampleProtocol,
+    resolved: ResolvedModel,
+    progress: bool,
+) -> Store:
+    loaded = load_model(
+        resolved,
+        dtype=config.dtype,
+        device=config.device,
+        allow_download=config.allow_download,
+        allow_pickle=config.allow_pickle,
+        local_rank=ctx.local_rank,
+    )
+    manifest = store_manifest(loaded, protocol, config.pool)
+    existing = check_existing(out, manifest)
+    todo = [c for c in protocol.conditions if c not in existing or not config.resume]
+    inputs = Inputs(loaded, protocol.by_id)
+    units = plan_inputs(inputs, protocol.inputs(todo), config.batch_size) if todo else []
+    partial = out / PARTIAL_DIR
+    ctx.barrier()  # every rank has read the folder's records
+
+    def prepare() -> None:
+        remove_leftovers(out, existing)
+        if todo:
+            plan = plan_record(manifest, todo, config.batch_size, units)
+            prepare_partial(partial, plan, config.resume)
+
+    _on_main(ctx, prepare, "preparing the store folder")
+    if not todo:
+        return open_store(out)
+
+    mine = [u for i, u in enumerate(units) if i % ctx.world_size == ctx.rank]
+    threads = config.threads
+    if threads is None:
+        threads = default_threads(loaded.device, loaded.hidden_size)
+    with torch_threads(threads):
+        show = progress and ctx.is_main
+        ok = _run_units(loaded, config.pool, inputs, mine, partial, manifest["dtype"], show)
+    if not ctx.all_ok(ok):
+        raise RuntimeError("extraction failed on another rank; see its error")
+
+    def finish() -> None:
+        shape = (loaded.num_layers, loaded.hidden_size)
+        files = _kept_records(out, [c for c in existing if c not in todo])
+        files.update(assemble(out, partial, units, protocol.samples, todo, shape,
+                              manifest["dtype"]))
+        files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(protocol.samples))
+        mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
+        manifest["conditions"] = ordered_conditions([*existing, *todo])
+        manifest["templates"] = render_templates(loaded.processor, manifest["conditions"])
+        manifest[FILES_KEY] = {name: files[name] for name in sorted(files)}
+        manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        write_json(out / MANIFEST_FILE, manifest)  # the store is complete from here on
+        shutil.rmtree(partial)
+
+    _on_main(ctx, finish, "assembling the store")
+    return open_store(out)
+
+
+def _kept_records(out: Path, conditions: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The manifest entries of condition files a run keeps (computed if the manifest has none)."""
+    if not conditions:
+        return {}
+    recorded = read_json(out / MANIFEST_FILE).get(FILES_KEY) or {}
+    names = [f"{c}.safetensors" for c in conditions]
+    return {name: recorded.get(name) or file_record(out / name) for name in names}
 
 
 def _cuda_available() -> bool:

@@ -7,7 +7,8 @@ own chunk file in ``OUT/.partial/`` as soon as it is done, so memory does not gr
 of samples and a killed run resumes where it stopped; :func:`assemble` then streams the final
 ``<condition>.safetensors`` files from the chunks. :func:`check_existing` and
 :func:`prepare_partial` refuse a folder holding a store or a partial run that differs from this
-one (:data:`COMPATIBILITY_KEYS`).
+one (:data:`COMPATIBILITY_KEYS`); :func:`remove_leftovers` deletes what a killed run left that
+can never be resumed (temporaries, the ``.partial/`` of a run that had finished).
 
 Example:
     >>> from probing.samples import InputKey
@@ -31,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from affprobe.io import library_versions, sha256_json, write_json
+from affprobe.io import library_versions, read_json, sha256_json, write_json
+from affprobe.runfolder import remove_temporaries
 from probing.extract.inputs import Inputs
 from probing.models import LoadedModel
 from probing.samples import (
@@ -42,7 +44,7 @@ from probing.samples import (
     mismatch_map,
     render_templates,
 )
-from probing.store import memmap_states, read_metadata, write_states
+from probing.store import MANIFEST_FILE, memmap_states, read_metadata, write_states
 
 LAYER_CONVENTION = (
     "hidden_states: 0 = token embeddings (image features scattered in), "
@@ -123,7 +125,7 @@ def store_dtype(model_dtype: Any) -> str:
 
 
 def store_manifest(loaded: LoadedModel, protocol: SampleProtocol, pool: str) -> dict[str, Any]:
-    """The store's manifest (``created`` is filled when the store is complete)."""
+    """The store's manifest (``files`` and ``created`` are filled when the store is complete)."""
     from affprobe.umd import image_set_hash
     from prompts import prompt_set_hash
 
@@ -151,6 +153,7 @@ def store_manifest(loaded: LoadedModel, protocol: SampleProtocol, pool: str) -> 
             "categories": mismatch_map(categories) if len(categories) > 1 else {},
         },
         "templates": render_templates(loaded.processor, protocol.conditions),
+        "files": {},
         "created": "",
     }
 
@@ -180,24 +183,24 @@ def _differences(old: Mapping[str, Any], new: Mapping[str, Any], keys: Sequence[
     return out
 
 
+def _read_record(path: Path) -> dict[str, Any]:
+    record = read_json(path, fix="delete the folder, or choose another --out")
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: expected a JSON object; delete the folder, or choose another "
+                         "--out")
+    return record
+
+
 def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
-    """Conditions already complete in ``out``; raises if ``out`` holds something incompatible."""
-    if not out.exists():
-        return []
-    if not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder")
-    manifest_file = out / "manifest.json"
+    """Conditions already complete in ``out``; raises if ``out`` holds a store or a partial run
+    that differs from this one (``out`` is a ``probe extract`` folder: see
+    :func:`affprobe.runfolder.output_folder`)."""
+    manifest_file = out / MANIFEST_FILE
     plan_file = out / PARTIAL_DIR / PLAN_FILE
-    if not manifest_file.exists() and not plan_file.exists():
-        if any(out.iterdir()):
-            raise FileExistsError(
-                f"{out} is not empty and holds no activation store; choose a new or empty --out"
-            )
-        return []
     for file in (manifest_file, plan_file):
         if not file.exists():
             continue
-        record = json.loads(file.read_text(encoding="utf-8"))
+        record = _read_record(file)
         record = record.get("manifest", record)
         diffs = _differences(record, manifest, COMPATIBILITY_KEYS)
         if diffs:
@@ -211,15 +214,31 @@ def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
             )
     if not manifest_file.exists():
         return []
-    existing = json.loads(manifest_file.read_text(encoding="utf-8"))
+    existing = _read_record(manifest_file)
     return [c for c in existing.get("conditions", []) if (out / f"{c}.safetensors").exists()]
+
+
+def remove_leftovers(out: Path, existing: Sequence[str]) -> None:
+    """Delete what a killed run left in ``out`` that cannot be resumed: temporary files of
+    unfinished writes, and a ``.partial/`` whose conditions are all complete in the store (a run
+    killed while cleaning up) or that has no plan. Call it holding the folder's lock."""
+    partial = out / PARTIAL_DIR
+    remove_temporaries(out)
+    if not partial.is_dir():
+        return
+    plan_file = partial / PLAN_FILE
+    planned = _read_record(plan_file).get("conditions") if plan_file.exists() else None
+    if not isinstance(planned, list) or set(planned) <= set(existing):
+        shutil.rmtree(partial)
+    else:
+        remove_temporaries(partial)
 
 
 def prepare_partial(partial: Path, plan: Mapping[str, Any], resume: bool) -> None:
     """Make ``partial`` hold chunks of exactly this ``plan`` (keeping them when resuming)."""
     plan_file = partial / PLAN_FILE
     if plan_file.exists() and resume:
-        old = json.loads(plan_file.read_text(encoding="utf-8"))
+        old = _read_record(plan_file)
         diffs = _differences(old, plan, ("conditions", "batch_size", "plan_hash", "versions"))
         if diffs:
             raise ValueError(
@@ -227,8 +246,6 @@ def prepare_partial(partial: Path, plan: Mapping[str, Any], resume: bool) -> Non
                 + "; ".join(diffs)
                 + ". Rerun with the same settings to resume it, or pass --no-resume to discard it."
             )
-        for stale in [*partial.glob(".*.tmp"), *partial.parent.glob(".*.tmp")]:
-            stale.unlink()  # temporary files of a killed run (atomic writes never finished)
         return
     if partial.exists():
         shutil.rmtree(partial)
@@ -249,8 +266,9 @@ def assemble(
     conditions: Sequence[str],
     shape: tuple[int, int],
     dtype: str,
-) -> None:
-    """Stream each condition's ``[N, L+1, d]`` file together from the chunks, in index order."""
+) -> dict[str, dict[str, Any]]:
+    """Stream each condition's ``[N, L+1, d]`` file together from the chunks, in index order.
+    Returns the manifest entries (size, SHA-256) of the files written."""
     arrays: dict[str, np.ndarray] = {}
     where: dict[InputKey, tuple[str, int]] = {}
     for unit in units:
@@ -258,6 +276,7 @@ def assemble(
         arrays[unit.uid] = memmap_states(path)
         for row, key in enumerate(json.loads(read_metadata(path)["keys"])):
             where[InputKey(*key)] = (unit.uid, row)
+    records = {}
     for condition in conditions:
 
         def rows(condition: str = condition) -> Iterator[np.ndarray]:
@@ -265,4 +284,6 @@ def assemble(
                 uid, row = where[input_key(sample, condition)]
                 yield arrays[uid][row : row + 1]
 
-        write_states(out / f"{condition}.safetensors", rows(), (len(samples), *shape), dtype)
+        name = f"{condition}.safetensors"
+        records[name] = write_states(out / name, rows(), (len(samples), *shape), dtype)
+    return records

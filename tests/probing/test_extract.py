@@ -3,6 +3,7 @@ deduplication, refusal of incompatible folders, and clear errors on bad input.""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 
@@ -11,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
+from affprobe.runfolder import LOCK_FILE
 from probing.config import ExtractConfig
 from probing.extract import extract_store
 from probing.samples import mismatch_map
@@ -153,10 +155,17 @@ def test_store_is_readable_without_the_package_and_deduplicates(base_store, smal
     from prompts import prompt_set_hash
 
     assert manifest["prompt_set_hash"] == prompt_set_hash(instructions)
-    assert json.loads((base_store / "run.json").read_text())["config"]["batch_size"] == 4
+    run = json.loads((base_store / "run.json").read_text())
+    assert run["config"]["batch_size"] == 4 and run["kind"] == "probe extract"
+    data_files = ["index.csv", *(f"{c}.safetensors" for c in CONDITIONS4)]
     assert sorted(p.name for p in base_store.iterdir()) == sorted(
-        ["index.csv", "manifest.json", "run.json", *(f"{c}.safetensors" for c in CONDITIONS4)]
+        [*data_files, "manifest.json", "run.json", LOCK_FILE]
     )
+    # The manifest records each data file's size and SHA-256 (computed while it was written).
+    for name in data_files:
+        data = (base_store / name).read_bytes()
+        assert manifest["files"][name] == {"bytes": len(data),
+                                           "sha256": hashlib.sha256(data).hexdigest()}
 
 
 @pytest.mark.slow
@@ -195,10 +204,14 @@ def test_rerun_is_a_no_op_and_no_resume_recomputes_the_same_bytes(
     instructions, images = small_set
     out = tmp_path / "store"
     shutil.copytree(base_store, out)
-    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
+    def files():
+        return {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()
+                if p.name != LOCK_FILE}
+
+    before = files()
     kwargs = dict(images=images, instructions=instructions, batch_size=4)
     extract(out, conditions=CONDITIONS4, **kwargs)
-    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == before
+    assert files() == before
     extract(out, conditions=CONDITIONS4, resume=False, **kwargs)
     for name, (mtime, data) in before.items():
         if name.endswith(".safetensors") or name == "index.csv":
@@ -253,6 +266,7 @@ def test_a_store_of_another_model_or_prompt_set_is_refused(
 
 def test_bad_input_gives_one_clear_error_and_writes_nothing(tmp_path, tiny_env, small_set):
     from affprobe.checkpoints import CheckpointNotFoundError
+    from affprobe.errors import FolderOwnershipError
 
     instructions, images = small_set
     out = tmp_path / "store"
@@ -276,7 +290,7 @@ def test_bad_input_gives_one_clear_error_and_writes_nothing(tmp_path, tiny_env, 
     assert not out.exists()
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(FileExistsError, match="not empty and holds no activation store"):
+    with pytest.raises(FolderOwnershipError, match="not empty and was not made by affprobe"):
         extract(out, **kwargs)
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
 
@@ -332,10 +346,11 @@ def test_streamed_states_files_are_safetensors_files_and_memory_stays_flat(tmp_p
     small = rng.standard_normal((6, 5, 16)).astype(np.float16)
     save_file({"states": small}, str(tmp_path / "reference.safetensors"))
     blocks = (small[i : i + 2] for i in range(0, 6, 2))
-    write_states(tmp_path / "ours.safetensors", blocks, small.shape, "float16")
-    assert (tmp_path / "ours.safetensors").read_bytes() == (
-        tmp_path / "reference.safetensors"
-    ).read_bytes()
+    record = write_states(tmp_path / "ours.safetensors", blocks, small.shape, "float16")
+    data = (tmp_path / "reference.safetensors").read_bytes()
+    assert (tmp_path / "ours.safetensors").read_bytes() == data
+    # The size and SHA-256 returned were computed from the bytes as they were written.
+    assert record == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
     shape = (1024, 8, 1024)  # 32 MiB of float32
     source = tmp_path / "source.safetensors"

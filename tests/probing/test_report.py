@@ -127,8 +127,9 @@ def test_reports_refuse_mismatched_results(sweeps, tmp_path, planted):
           progress=False)
     with pytest.raises(ValueError, match="differ in seeds"):
         report([root / "sweep_a", other], tmp_path / "y")
-    with pytest.raises(FileNotFoundError, match="results.csv is missing.*not a sweep output"):
+    with pytest.raises(FileNotFoundError, match="run.json is missing.*not a sweep output"):
         report([tmp_path / "store_c"], tmp_path / "z")
+    assert not (tmp_path / "z").exists()
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from affprobe.device import torch_threads
-from affprobe.io import write_run_info
+from affprobe.runfolder import mark_folder
 from affprobe.synth import render_dataset
 from segmentation.checkpoint import save_weights
 from segmentation.config import TrainConfig
@@ -94,7 +94,7 @@ def make_run(seg_cache: Path) -> Callable[..., Path]:
             mp.setenv("AFFPROBE_CACHE", str(seg_cache))
             torch.manual_seed(0)
             model = build_model(config)
-        write_run_info(folder, config)
+        mark_folder(folder, "segment train", config)
         save_weights(model, folder / "best.safetensors", config.arch)
         return folder
 

@@ -12,7 +12,8 @@ from dataclasses import replace
 import pytest
 
 from affprobe.config import config_fields, config_from_arguments
-from affprobe.io import to_jsonable, write_run_info
+from affprobe.io import to_jsonable
+from affprobe.runfolder import mark_folder
 from affprobe.synth import SynthConfig
 from affprobe.umd import UMDDataset
 from segmentation.checkpoint import config_from_dict
@@ -86,7 +87,7 @@ def test_flags_round_trip_into_the_train_config(commands):
 def test_resume_keeps_the_stored_settings_and_applies_the_flags_given(commands, tmp_path):
     stored = TrainConfig(data="umd", out=str(tmp_path), lr=5e-3, crop=84, size=84, epochs=3,
                          taps=(1, 4, 7, 10))
-    write_run_info(tmp_path, stored)
+    mark_folder(tmp_path, "segment train", stored)
     parser, spec = commands["train"], commands["train"].get_default("spec")
     resumed = train_config(spec, parser.parse_args(["--out", str(tmp_path), "--resume",
                                                     "--epochs", "30"]))

@@ -72,7 +72,9 @@ def test_report_fig4_grid_from_checkpoint_examples(eval_scenes, narrow_run, tmp_
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert f"{summary['normals']['model']['mean']:.2f}°" in tab4
     assert not math.isnan(summary["normals"]["constant_baseline"]["mean"])
-    assert json.loads(written["run.json"].read_text())["runs"] == {"tiny": [str(tmp_path / "ev")]}
+    record = json.loads(written["run.json"].read_text())
+    assert record["runs"] == {"tiny": [str(tmp_path / "ev")]}
+    assert record["kind"] == "segment report"
 
 
 def test_plots_draw_into_the_given_axes_and_return_its_figure(write_pairs, tmp_path):

@@ -17,6 +17,10 @@ from safetensors.torch import load_file
 from segmentation.checkpoint import load_run, save_weights
 from segmentation.trainer import train
 
+#: A finished run folder (see segmentation.epochs).
+RUN_FILES = [".affprobe.lock", "best.safetensors", "current.json", "curves.png", "epochs",
+             "last.safetensors", "metrics.csv", "run.json"]
+
 
 def metrics(run: Path) -> list[dict[str, float]]:
     with open(run / "metrics.csv", newline="") as fh:
@@ -41,16 +45,10 @@ def test_multitask_run_layout_and_exact_resume(train_config, tmp_path):
     assert [r["epoch"] for r in rows] == [1, 2, 3]
     assert rows[-1]["train_loss"] < 0.7 * rows[0]["train_loss"]
     assert rows[-1]["val_normal_deg"] < rows[0]["val_normal_deg"] - 8.0
-    for name in (
-        "run.json",
-        "metrics.csv",
-        "curves.png",
-        "best.safetensors",
-        "last.safetensors",
-        "last_state.pt",
-    ):
-        assert (straight / name).is_file(), name
+    assert sorted(p.name for p in straight.iterdir()) == RUN_FILES
+    assert [p.name for p in (straight / "epochs").iterdir()] == ["epoch-0003"]
     info = json.loads((straight / "run.json").read_text())
+    assert info["kind"] == "segment train"
     best_epoch = min(rows, key=lambda r: r["val_loss"])["epoch"]
     assert info["best_epoch"] == best_epoch and info["config"]["lr"] == 5e-3
     assert info["trained_parameters"] == sum(
@@ -59,7 +57,8 @@ def test_multitask_run_layout_and_exact_resume(train_config, tmp_path):
         if "running" not in k and "num_batches" not in k
     )
     assert not any(k.startswith("backbone.") for k in load_file(straight / "best.safetensors"))
-    torch.load(straight / "last_state.pt", weights_only=True)
+    state = torch.load(straight / "epochs" / "epoch-0003" / "state.pt", weights_only=True)
+    assert state["epoch"] == 3 and state["best"]["epoch"] == best_epoch
 
     resumed_dir = tmp_path / "resumed"
     train(train_config(resumed_dir, epochs=3), progress=False, stop_after=1)
@@ -69,13 +68,14 @@ def test_multitask_run_layout_and_exact_resume(train_config, tmp_path):
     with pytest.raises(ValueError, match="lr 0.005 -> 0.001"):
         train(train_config(resumed_dir, epochs=3, lr=1e-3, resume=True), progress=False)
     train(train_config(resumed_dir, epochs=3, resume=True), progress=False)
-    a, b = load_file(straight / "last.safetensors"), load_file(resumed_dir / "last.safetensors")
-    assert a.keys() == b.keys()
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
-    assert [r["val_loss"] for r in metrics(resumed_dir)] == pytest.approx(
-        [r["val_loss"] for r in rows], rel=1e-5
-    )
+    for name in ("last.safetensors", "best.safetensors"):  # bit-identical on CPU
+        a, b = load_file(straight / name), load_file(resumed_dir / name)
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[key], b[key]) for key in a), name
+    resumed_rows = metrics(resumed_dir)
+    for row in (*rows, *resumed_rows):
+        del row["seconds"]
+    assert resumed_rows == rows
 
     model, loaded = load_run(straight)
     assert loaded == train_config(tmp_path / "straight", epochs=3)
@@ -133,9 +133,14 @@ def test_torchrun_ddp_two_cpu_processes(training_scenes, seg_cache, tmp_path):
         "--no-progress",
     ]
     environment = {**os.environ, "AFFPROBE_CACHE": str(seg_cache), "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert result.stdout.count("trained parameters:") == 1  # only rank 0 reports and writes
+    # Stopped after the first epoch, then resumed: every rank resumes from the committed epoch
+    # (rank 0 alone locks the folder, or the second rank would be refused).
+    for extra in (["--stop-after", "1"], ["--resume"]):
+        command[command.index("--master_port") + 1] = str(_free_port())
+        result = subprocess.run(command + extra, env=environment, capture_output=True,
+                                text=True, timeout=240)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert result.stdout.count("trained parameters:") == 1  # only rank 0 reports, writes
     info = json.loads((out / "run.json").read_text())
     assert info["world_size"] == 2
     assert info["max_param_divergence"] == 0.0  # DDP kept both replicas identical
@@ -143,11 +148,5 @@ def test_torchrun_ddp_two_cpu_processes(training_scenes, seg_cache, tmp_path):
     assert [r["epoch"] for r in rows] == [1, 2]
     # both shards together saw every training frame once per epoch, and every val frame
     assert all(r["train_samples"] == 8 and r["val_samples"] == 8 for r in rows)
-    assert sorted(p.name for p in out.iterdir()) == [
-        "best.safetensors",
-        "curves.png",
-        "last.safetensors",
-        "last_state.pt",
-        "metrics.csv",
-        "run.json",
-    ]
+    assert sorted(p.name for p in out.iterdir()) == RUN_FILES
+    assert [p.name for p in (out / "epochs").iterdir()] == ["epoch-0002"]
