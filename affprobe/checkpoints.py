@@ -7,6 +7,7 @@ error names every place tried, the hub id and the flag that opts into downloadin
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 
@@ -31,6 +32,7 @@ def resolve_checkpoint(
     what: str = "checkpoint",
     flag: str = "--allow-download",
     cache_dir: str | os.PathLike[str] | None = None,
+    allow_patterns: Sequence[str] | None = None,
 ) -> Path:
     """Return the local folder holding ``source`` (optionally its ``subfolder``).
 
@@ -41,6 +43,8 @@ def resolve_checkpoint(
         what: how to call the thing in the error message.
         flag: the CLI flag that sets ``allow_download``, named in the error.
         cache_dir: a Hugging Face hub cache other than the default one.
+        allow_patterns: glob patterns of the repo files to fetch (default: all, or the
+            ``subfolder``'s), e.g. ``["*.json", "*.safetensors"]`` to skip pickled and TF copies.
 
     Example:
         >>> (scratch / "psi0" / "ckpt").mkdir(parents=True)
@@ -61,6 +65,9 @@ def resolve_checkpoint(
         from huggingface_hub import snapshot_download
 
         patterns = [f"{subfolder.strip('/')}/*"] if subfolder else None
+        if allow_patterns is not None:
+            prefix = f"{subfolder.strip('/')}/" if subfolder else ""
+            patterns = [prefix + pattern for pattern in allow_patterns]
         try:
             root = Path(
                 snapshot_download(

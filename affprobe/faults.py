@@ -8,6 +8,8 @@ the rename. Two environment variables drive it:
     at the n-th boundary of the process (1-based), ``kill`` sends SIGKILL to the process (as a
     crash or ``kill -9`` would), ``enospc`` raises ``OSError(ENOSPC)`` (a full disk) and
     ``eacces`` raises ``OSError(EACCES)`` (a folder made read-only), naming the file.
+    ``<what>@<pattern>`` (anything but a number after the ``@``) does it at the first boundary
+    whose path matches the ``fnmatch`` pattern, e.g. ``kill@*/eval/seed43/summary.json``.
 ``AFFPROBE_FAULT_LOG=<file>``
     appends ``<n> <path>`` for every boundary, so a test can count a run's boundaries first.
 
@@ -17,6 +19,7 @@ Unset (the normal case), a boundary costs one dictionary lookup.
 from __future__ import annotations
 
 import errno
+import fnmatch
 import os
 import signal
 import stat
@@ -28,12 +31,14 @@ KINDS = ("kill", "enospc", "eacces")
 _count = 0
 
 
-def parse_fault(spec: str) -> tuple[str, int]:
-    """``"kill@3"`` -> ``("kill", 3)``, with an error naming the variable."""
-    kind, _, n = spec.partition("@")
-    if kind not in KINDS or not n.isdigit() or int(n) < 1:
-        raise ValueError(f"{ENV}={spec!r}: expected <{'|'.join(KINDS)}>@<n>, n >= 1")
-    return kind, int(n)
+def parse_fault(spec: str) -> tuple[str, int | str]:
+    """``"kill@3"`` -> ``("kill", 3)``, ``"kill@*/x.csv"`` -> ``("kill", "*/x.csv")``, with an
+    error naming the variable."""
+    kind, _, at = spec.partition("@")
+    if kind not in KINDS or not at or (at.isdigit() and int(at) < 1):
+        raise ValueError(f"{ENV}={spec!r}: expected <{'|'.join(KINDS)}>@<n>, n >= 1, or "
+                         f"<{'|'.join(KINDS)}>@<path pattern>")
+    return kind, int(at) if at.isdigit() else at
 
 
 def write_boundary(path: str | os.PathLike[str]) -> None:
@@ -51,8 +56,8 @@ def write_boundary(path: str | os.PathLike[str]) -> None:
                 os.fsync(fh.fileno())
     if not spec:
         return
-    kind, n = parse_fault(spec)
-    if _count != n:
+    kind, at = parse_fault(spec)
+    if _count != at and not (isinstance(at, str) and fnmatch.fnmatch(str(path), at)):
         return
     if kind == "kill":
         os.kill(os.getpid(), signal.SIGKILL)

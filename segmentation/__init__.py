@@ -10,6 +10,7 @@ package itself (loaded on first use, so ``import segmentation`` stays light)::
     result = seg.evaluate_checkpoint(run_dir, "data/umd")
     packets = seg.predict_file(run_dir, "mug.jpg", depth="mug_depth.png").packets
     seg.write_report({"ours": [result]}, "reports/seg")
+    seg.run_protocol(seg.ProtocolConfig(data="data/umd", out="runs/paper"))  # all of the above
 
 Example:
     >>> import segmentation
@@ -27,7 +28,7 @@ from typing import Any
 _EXPORTS: dict[str, str] = {
     **dict.fromkeys(
         ("TrainConfig", "DataConfig", "ModelConfig", "AugmentConfig", "EvalConfig",
-         "PredictConfig", "ReportConfig", "NormalsConfig", "AuditConfig"),
+         "PredictConfig", "IsolationConfig", "ReportConfig", "NormalsConfig", "AuditConfig"),
         "segmentation.config",
     ),
     "train": "segmentation.trainer",
@@ -38,8 +39,13 @@ _EXPORTS: dict[str, str] = {
     **dict.fromkeys(("evaluate_checkpoint", "evaluate_folders", "EvalResult"),
                     "segmentation.evaluate"),
     **dict.fromkeys(("grasp_packet", "grasp_packets", "GraspPacket"), "segmentation.grasp"),
-    **dict.fromkeys(("predict_file", "predict_maps", "render_overlay"), "segmentation.predict"),
+    **dict.fromkeys(("predict_file", "predict_images", "iter_predictions", "predict_maps",
+                     "render_overlay"), "segmentation.predict"),
+    **dict.fromkeys(("load_isolator", "Isolator", "Isolation"), "segmentation.isolation"),
+    **dict.fromkeys(("plot_contact_sheet", "sheet_row"), "segmentation.contact_sheet"),
     **dict.fromkeys(("write_report", "load_groups"), "segmentation.report"),
+    **dict.fromkeys(("run_protocol", "ProtocolConfig", "demo", "demo_run"),
+                    "segmentation.protocol"),
     **dict.fromkeys(("plot_curves", "plot_per_class", "plot_examples"), "segmentation.plots"),
 }
 

@@ -102,10 +102,13 @@ class FrozenDinov2(nn.Module):
     It is frozen (no parameter requires grad), always in eval mode, and runs under
     ``torch.no_grad`` so no activations are kept for backward. Input: normalised images
     [B, 3, H, W] with H and W multiples of the patch size; output: one [B, d, H/p, W/p] map per tap
-    (CLS and register tokens dropped).
+    (CLS and register tokens dropped): ``hidden_states[k + 1]``, the output of block k, passed
+    through the model's final LayerNorm when ``norm`` (as DINOv2's
+    ``get_intermediate_layers(..., norm=True)``).
     """
 
-    def __init__(self, model: nn.Module, taps: tuple[int, ...] = DEFAULT_TAPS) -> None:
+    def __init__(self, model: nn.Module, taps: tuple[int, ...] = DEFAULT_TAPS,
+                 norm: bool = True) -> None:
         super().__init__()
         config = model.config
         if getattr(config, "model_type", None) != "dinov2_with_registers":
@@ -121,6 +124,7 @@ class FrozenDinov2(nn.Module):
             )
         self.model = model
         self.taps = tuple(taps)
+        self.norm = bool(norm)
         self.hidden_size = int(config.hidden_size)
         self.patch_size = int(config.patch_size)
         self.num_prefix_tokens = 1 + int(config.num_register_tokens)
@@ -147,7 +151,10 @@ class FrozenDinov2(nn.Module):
             out = self.model(pixel_values=pixel_values, output_hidden_states=True)
             maps = []
             for block in self.taps:
-                tokens = out.hidden_states[block + 1][:, self.num_prefix_tokens :]
+                tokens = out.hidden_states[block + 1]
+                if self.norm:
+                    tokens = self.model.layernorm(tokens)
+                tokens = tokens[:, self.num_prefix_tokens :]
                 maps.append(tokens.transpose(1, 2).reshape(batch, self.hidden_size, *grid))
         return maps
 
@@ -156,9 +163,11 @@ def load_backbone(
     name_or_path: str = "dinov2-base",
     *,
     taps: tuple[int, ...] = DEFAULT_TAPS,
+    norm: bool = True,
     allow_download: bool = False,
 ) -> FrozenDinov2:
-    """Load a frozen DINOv2-with-registers backbone by registry name, folder or hub id."""
+    """Load a frozen DINOv2-with-registers backbone by registry name, folder or hub id
+    (``norm``: the final LayerNorm on the taps)."""
     from transformers import Dinov2WithRegistersModel
 
     folder = resolve_backbone(name_or_path, allow_download=allow_download)
@@ -177,7 +186,7 @@ def load_backbone(
         where = weights if weights.is_file() else folder
         raise CorruptFileError(f"{where}: cannot load the DINOv2 backbone ({reason}); {fix}"
                                ) from None
-    return FrozenDinov2(model, taps)
+    return FrozenDinov2(model, taps, norm)
 
 
 def random_backbone(

@@ -42,9 +42,16 @@ from segmentation.outputs import TRAIN
 WEIGHTS_FORMAT = "affprobe-segmentation-1"
 
 
+#: Settings an older ``run.json`` lacks, and the values such a run was trained with: raw taps,
+#: and the validation carve-out drawn with the run's own seed.
+_LEGACY = {"tap_norm": lambda data: False, "split_seed": lambda data: data.get("seed", 42)}
+
+
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a TrainConfig from its JSON form (lists back to tuples; unknown keys ignored)."""
+    """Rebuild a TrainConfig from its JSON form (lists back to tuples; unknown keys ignored;
+    a run recorded without a later setting gets the value it was trained with)."""
     hints = typing.get_type_hints(TrainConfig)
+    data = {**{k: legacy(data) for k, legacy in _LEGACY.items() if k not in data}, **data}
     values: dict[str, Any] = {}
     for f in dataclasses.fields(TrainConfig):
         if f.name not in data:

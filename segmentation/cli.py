@@ -8,6 +8,7 @@ from affprobe.cli_util import run_cli
 COMMAND_MODULES = [
     "segmentation.cli_eval",
     "segmentation.cli_train",
+    "segmentation.cli_run",
     "affprobe.cli_data",
 ]
 

@@ -4,8 +4,10 @@ Examples::
 
     segment eval --pred preds/ --gt gt/ --out eval/
     segment eval --checkpoint runs/seed42 --data /data/umd --split test
+    segment eval --checkpoint runs/seed42 --data /data/umd --isolation gdino-name
     segment predict --checkpoint runs/seed42 mug.jpg --depth mug_depth.png --task grasp,cut \\
         --out out/
+    segment predict --checkpoint runs/seed42 photos/ --isolation gdino-generic --out out/
     segment report --run ours=runs/s41/eval-test,runs/s42/eval-test --run dlv3=runs/dl/eval-test \\
         --out reports/seg
 """
@@ -26,8 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval",
         help="score predictions with the aff-seg-eval protocol (PNG folders or a checkpoint)",
         description="Score label-map PNG folders (--pred/--gt), or run a checkpoint over a split "
-        "(--checkpoint/--data) and score it. Writes per_image.csv, per_class.csv/.md, "
-        "summary.json (and pred/, gt/, examples/ for checkpoints).",
+        "(--checkpoint/--data) and score it, optionally with the object isolated first "
+        "(--isolation, Tab. 5). Writes per_image.csv, per_class.csv/.md, summary.json (and "
+        "pred/, gt/, examples/, isolation.csv for checkpoints).",
     )
     src = ev.add_argument_group("PNG folders")
     src.add_argument("--pred", help="folder of predicted label PNGs (ids 0..7)")
@@ -40,21 +43,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     pr = subparsers.add_parser(
         "predict",
-        help="predict on an image: grasp packets (JSON) and an overlay PNG",
-        description="Print the grasp packets (Eq. 2) of an image as JSON; with --out, write an "
-        "overlay PNG (mask and the normal as an arrow at p_c), the label map and the JSON.",
+        help="predict on images of any size: grasp packets (JSON), overlays, contact sheets",
+        description="Print the grasp packets (Eq. 2) of each image as JSON (one object for one "
+        "image file, else {\"images\": [...]}); with --out, write per image an overlay PNG (masks "
+        "and the normal as an arrow at the contact point), the label map and the JSON, and "
+        "contact-sheet pages. Without --depth a packet has the 2-D contact point and the normal.",
     )
-    pr.add_argument("image", help="RGB image file")
+    pr.add_argument("image", nargs="+", help="RGB image files, or folders of images")
     pr.add_argument("--checkpoint", required=True, help="training run folder")
-    pr.add_argument("--depth", help="depth: uint16 PNG in millimetres, or .npy in metres")
-    pr.add_argument("--out", help="folder for the overlay, label map and JSON")
+    pr.add_argument("--depth", help="depth of a single image: uint16 PNG in millimetres, or "
+                                    ".npy in metres")
+    pr.add_argument("--out", help="folder for the overlays, label maps, JSON and contact sheets")
     pr.set_defaults(func=run_predict, spec=add_config_arguments(pr, PredictConfig))
 
     rp = subparsers.add_parser(
         "report",
         help="Tab. 2-4 tables (Markdown/CSV/LaTeX), Fig. 3 bar chart and Fig. 4 grid",
         description="Build tables and figures from evaluation folders. Several folders under one "
-        "label (seeds) are reported as mean +- std.",
+        "label (seeds) are reported as mean +- sample std (ddof 1).",
     )
     rp.add_argument(
         "--run",
@@ -99,11 +105,15 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    from segmentation.predict import predict_file
+    from pathlib import Path
 
-    result = predict_file(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
-                          config=config_from_arguments(args.spec, args))
-    json.dump(result.as_dict(), sys.stdout, indent=2)
+    from segmentation.predict import iter_predictions
+
+    single = len(args.image) == 1 and Path(args.image[0]).is_file()
+    results = iter_predictions(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
+                               config=config_from_arguments(args.spec, args))
+    shown = [result.as_dict() for result in results]
+    json.dump(shown[0] if single else {"images": shown}, sys.stdout, indent=2)
     print()
     return 0
 

@@ -15,7 +15,8 @@ training           :class:`TrainConfig`            ``train``, ``segment train``
                    :class:`ModelConfig`,
                    :class:`AugmentConfig`
 evaluation         :class:`EvalConfig`             ``evaluate_folders/_checkpoint``, ``eval``
-prediction         :class:`PredictConfig`          ``predict_file``, ``segment predict``
+prediction         :class:`PredictConfig`          ``predict_images``, ``segment predict``
+isolation          :class:`IsolationConfig`        nested in the two above
 report             :class:`ReportConfig`           ``write_report``, ``segment report``
 normals            :class:`NormalsConfig`,         ``segment normals``, ``audit_dataset``
                    :class:`AuditConfig`
@@ -52,6 +53,23 @@ BACKBONES: dict[str, str | None] = {
     "dinov2-small": "facebook/dinov2-with-registers-small",
     "tiny": None,
 }
+#: Registry names of the object-isolation models (Sec. 6.3, Tab. 5) and their Hugging Face ids.
+#: The paper names neither size; the defaults are SAM ViT-H (the SAM authors' default model)
+#: and Grounding DINO base (the larger of the two transformers releases).
+SEGMENTERS: dict[str, str] = {
+    "sam-vit-base": "facebook/sam-vit-base",
+    "sam-vit-large": "facebook/sam-vit-large",
+    "sam-vit-huge": "facebook/sam-vit-huge",
+}
+DETECTORS: dict[str, str] = {
+    "grounding-dino-tiny": "IDEA-Research/grounding-dino-tiny",
+    "grounding-dino-base": "IDEA-Research/grounding-dino-base",
+}
+#: Isolation regimes (``none``: the raw image) and the gray the background becomes.
+ISOLATIONS = ("none", "oracle", "gdino-name", "gdino-generic")
+DEFAULT_GRAY = 128
+#: How ``segment predict`` fits an image to the network input (see :class:`PredictConfig`).
+FITS = ("auto", "crop", "square")
 #: Patch size and depth shared by every registry backbone (ViT-x/14, 12 blocks).
 BACKBONE_PATCH_SIZE = 14
 BACKBONE_BLOCKS = 12
@@ -136,8 +154,11 @@ def frame_size(root: str | os.PathLike[str]) -> tuple[int, int]:
 
     frames = UMDDataset(root).frames()
     _require(bool(frames), f"{root} holds no frames (no tools/<tool>_<NN>/*_rgb.jpg)")
-    with Image.open(frames[0].rgb_path) as image:
-        width, height = image.size
+    try:
+        with Image.open(frames[0].rgb_path) as image:
+            width, height = image.size
+    except (OSError, SyntaxError) as err:  # PIL's UnidentifiedImageError is an OSError
+        raise ValueError(f"corrupt image {frames[0].rgb_path}: {err}") from None
     return height, width
 
 
@@ -172,7 +193,11 @@ class DataConfig:
 
     crop: int = option(448, help="centre crop of the frame, pixels (then resized to --size)")
     size: int = option(448, help="network input size, pixels (a multiple of the patch size)")
-    seed: int = option(42, help="seed of the validation carve-out, augmentation and init")
+    seed: int = option(42, help="seed of the training run: initialisation, batch order and "
+                                "augmentation")
+    split_seed: int = option(0, help="seed of the validation carve-out (and so of the class "
+                                     "weights), fixed apart from --seed so that every seed "
+                                     "trains on the same frames")
     val_fraction: float = option(0.3, help="share of the official training frames held out "
                                            "for validation")
     median: int = option(DEFAULT_MEDIAN, help="median filter size of normals from depth "
@@ -216,6 +241,11 @@ class ModelConfig:
     no_normals: bool = option(False, help="segmentation only: no normal head, "
                                           "lambda_n = lambda_s = 0")
     taps: tuple[int, ...] = option(DEFAULT_TAPS, help="0-based backbone blocks tapped")
+    tap_norm: bool = option(True, help="apply the backbone's final LayerNorm to every tap "
+                                       "(default on: the taps DINOv2's own "
+                                       "get_intermediate_layers(norm=True) gives and DPT / Depth "
+                                       "Anything heads read); --no-tap-norm: the raw block "
+                                       "outputs")
     detail_channels: tuple[int, ...] = option((32, 64, 96, 128),
                                               help="widths of the spatial-detail encoder")
     proj_channels: int = option(256, help="width of each tap's 1x1 projection")
@@ -224,7 +254,10 @@ class ModelConfig:
                                                help="widths of the fusion stages")
     normal_hidden: int = option(32, help="hidden width of the normal head")
     deeplab_weights: str | None = option(
-        None, help="deeplabv3: a local DeepLabV3-ResNet50 or ResNet-50 weights file")
+        None, metavar="FILE",
+        help="deeplabv3: a local torchvision DeepLabV3-ResNet50 or ResNet-50 state dict to start "
+             "from, as the paper's fine-tuned control (nothing downloads); without it the control "
+             "starts from random weights and is labelled 'random init' in every report")
 
     def validate(self) -> None:
         _check_choice("arch", self.arch, ARCHITECTURES)
@@ -263,11 +296,15 @@ class ModelConfig:
 
 
 def _check_backbone(name: str) -> None:
-    if name in BACKBONES or Path(name).expanduser().is_dir():
+    _check_model("backbone", name, BACKBONES)
+
+
+def _check_model(what: str, name: str, registry: dict[str, Any]) -> None:
+    if name in registry or Path(name).expanduser().is_dir():
         return
     hub_id = name.count("/") == 1 and not name.startswith(("/", ".", "~"))
-    _require(hub_id, f"backbone {name!r} is neither a registry name "
-                     f"({', '.join(BACKBONES)}), a local folder nor a Hugging Face id "
+    _require(hub_id, f"{what} {name!r} is neither a registry name "
+                     f"({', '.join(registry)}), a local folder nor a Hugging Face id "
                      "(owner/name)")
 
 
@@ -319,12 +356,35 @@ class TrainConfig(DataConfig, ModelConfig):
 
 
 @dataclass
+class IsolationConfig:
+    """The models of object isolation (Sec. 6.3, Tab. 5; :mod:`segmentation.isolation`)."""
+
+    segmenter: str = option("sam-vit-huge", help="SAM checkpoint: sam-vit-base, sam-vit-large, "
+                                                 "sam-vit-huge, a local folder or a hub id")
+    detector: str = option("grounding-dino-base",
+                           help="Grounding DINO checkpoint of the gdino-* regimes: "
+                                "grounding-dino-tiny, grounding-dino-base, a local folder or a "
+                                "hub id")
+    box_threshold: float = option(0.35, help="Grounding DINO keeps the boxes scoring above it")
+    gray: int = option(DEFAULT_GRAY, help="gray level (0-255, every channel) of the background")
+    allow_download: bool = option(False, help="fetch a checkpoint that is not cached")
+
+    def validate(self) -> None:
+        _check_model("segmenter", self.segmenter, SEGMENTERS)
+        _check_model("detector", self.detector, DETECTORS)
+        _require(0.0 <= self.box_threshold < 1.0,
+                 f"box_threshold must be in [0, 1), got {self.box_threshold}")
+        _require(0 <= self.gray <= 255, f"gray must be in 0..255, got {self.gray}")
+
+
+@dataclass
 class EvalConfig:
     """Settings of an evaluation (written to ``run.json``).
 
     ``beta2`` is 0.3 as in the paper's Tab. 2 (the official toolkit's own default call is
     equivalent to 1.0). ``split``, ``weights``, ``batch_size``, ``device``, ``examples`` and
-    ``normal_region`` apply to checkpoint evaluations.
+    ``normal_region`` apply to checkpoint evaluations, as does ``isolation`` (the object
+    composited onto gray before the model sees it, Tab. 5) with its models in ``isolator``.
     """
 
     beta2: float = option(0.3, help="beta^2 of the weighted F-measure")
@@ -339,6 +399,11 @@ class EvalConfig:
     examples: int = option(6, help="frames (one per tool) saved for the Fig. 4 grid")
     limit: int | None = option(None, metavar="N", help="evaluate only the first N images")
     progress: bool = option(True, help="show progress bars")
+    isolation: str = option("none", choices=ISOLATIONS,
+                            help="composite the object onto gray through a SAM mask first "
+                                 "(Tab. 5), its box from the ground truth (oracle) or Grounding "
+                                 "DINO with the category name or a generic prompt")
+    isolator: IsolationConfig = nested(IsolationConfig, prefix="")
 
     def validate(self) -> None:
         _require(self.beta2 > 0, f"beta2 must be > 0, got {self.beta2}")
@@ -349,6 +414,8 @@ class EvalConfig:
         _require(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
         _require(self.examples >= 0, f"examples must be >= 0, got {self.examples}")
         _require(self.limit is None or self.limit >= 1, f"limit must be >= 1, got {self.limit}")
+        _check_choice("isolation", self.isolation, ISOLATIONS)
+        self.isolator.validate()
         check_run_device(self.device)
 
 
@@ -365,6 +432,19 @@ class PredictConfig:
     tau: float = option(DEFAULT_TAU, help="mask threshold of the packets (Eq. 2)")
     device: str = option("cpu", help="cpu, cuda, cuda:N or auto")
     weights: str = option("best", choices=WEIGHTS, help="which weights of the run")
+    fit: str = option("auto", choices=FITS,
+                      help="crop: the run's centre crop window (as in evaluation); square: the "
+                           "largest centred square, resized to the run's input size; auto: crop "
+                           "for images of the size of the run's frames, else square")
+    isolation: str = option("none", choices=ISOLATIONS,
+                            help="composite the object onto gray through a SAM mask first, its "
+                                 "box from Grounding DINO prompted with --object-name "
+                                 "(gdino-name) or a generic prompt (gdino-generic)")
+    object_name: str | None = option(None, metavar="NAME",
+                                     help="the object's name, for --isolation gdino-name")
+    isolator: IsolationConfig = nested(IsolationConfig, prefix="")
+    sheet_rows: int = option(8, help="images per contact-sheet page written with --out "
+                                     "(0: none)")
 
     def validate(self) -> None:
         from affprobe.taxonomy import affordance_id
@@ -374,6 +454,16 @@ class PredictConfig:
         check_intrinsics(self.intrinsics)
         _check_tau(self.tau)
         _check_choice("weights", self.weights, WEIGHTS)
+        _check_choice("fit", self.fit, FITS)
+        _check_choice("isolation", self.isolation, ISOLATIONS)
+        _require(self.isolation != "oracle", "isolation 'oracle' takes its box from the ground "
+                 "truth, which plain images lack; use gdino-name or gdino-generic (oracle is "
+                 "for segment eval)")
+        _require(self.isolation != "gdino-name" or bool(self.object_name),
+                 "isolation 'gdino-name' prompts Grounding DINO with the object's name; give "
+                 "it with --object-name (object_name)")
+        _require(self.sheet_rows >= 0, f"sheet_rows must be >= 0, got {self.sheet_rows}")
+        self.isolator.validate()
         check_run_device(self.device)
 
 
@@ -382,6 +472,9 @@ class ReportConfig:
     """Settings of ``write_report`` / ``segment report``."""
 
     max_examples: int = option(6, help="rows of the Fig. 4 grid")
+    title: str = option("Segmentation report", help="the heading of REPORT.md")
+    note: str | None = option(None, metavar="TEXT",
+                              help="a line shown under the heading and under every figure")
 
     def validate(self) -> None:
         _require(self.max_examples >= 1, f"max_examples must be >= 1, got {self.max_examples}")

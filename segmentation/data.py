@@ -2,7 +2,8 @@
 
 Splits: ``test`` is the official test categories (``category_split.txt``); ``train`` / ``val`` are a
 seeded carve-out of the official training categories (``val_fraction`` of its frames, drawn with
-``seed``); ``trainval`` is the whole official training split.
+``split_seed``, not the run's ``seed``: runs of different seeds share it); ``trainval`` is the
+whole official training split.
 
 Each item is a dict:
 
@@ -24,7 +25,7 @@ Example:
     >>> ds = UMDSegmentationDataset(synth_root, "val", DataConfig(crop=56, size=56))
     >>> item = ds[0]
     >>> item["target"].shape, item["normals"].shape, item["frame"]["instance"]
-    (torch.Size([7, 56, 56]), torch.Size([3, 56, 56]), 'hammer_01')
+    (torch.Size([7, 56, 56]), torch.Size([3, 56, 56]), 'cup_01')
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ class UMDSegmentationDataset(Dataset):
         self.umd = UMDDataset(root, intrinsics)
         self.split = split
         if frames is None:
-            frames = split_frames(self.umd, split, self.config.seed, self.config.val_fraction)
+            frames = split_frames(self.umd, split, self.config.split_seed,
+                                  self.config.val_fraction)
             if self.config.max_frames is not None and len(frames) > self.config.max_frames:
                 picks = np.linspace(0, len(frames) - 1, self.config.max_frames).round()
                 frames = [frames[int(i)] for i in picks]

@@ -99,6 +99,14 @@ class DeepLabV3Affordance(nn.Module):
         return list(missing)
 
 
+def initialisation(config: Any) -> str | None:
+    """How a run's DeepLabV3 control started: ``"pretrained"`` (a local weights file) or
+    ``"random init"``; None for the decoder over DINOv2."""
+    if getattr(config, "arch", None) != DeepLabV3Affordance.arch:
+        return None
+    return "pretrained" if getattr(config, WEIGHTS_FIELD, None) else "random init"
+
+
 def build_deeplabv3(config: Any | None = None) -> DeepLabV3Affordance:
     """The control model; ``config.deeplab_weights`` (if set) names a local weights file."""
     model = DeepLabV3Affordance()

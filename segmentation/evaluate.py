@@ -13,6 +13,8 @@ Outputs of an evaluation folder:
 * ``summary.json``: mean Jaccard and F^w_beta, per-class values, normal metrics when present;
 * ``normals_per_tool.csv`` (checkpoints predicting normals);
 * ``pred/`` and ``gt/`` label PNGs and ``examples/`` (Fig. 4 material) for checkpoints;
+* ``isolation.csv`` (checkpoints evaluated with ``isolation``): per image, how the object was
+  isolated (:mod:`segmentation.isolation`);
 * ``run.json``: kind ``segment eval``, the config and library versions.
 
 The folder is opened with :func:`segmentation.outputs.open_output` (owned by ``segment eval``,
@@ -67,7 +69,7 @@ class EvalResult:
 
 #: The files and folders an evaluation writes (removed first when a folder is evaluated again).
 OUTPUT_FILES = ("per_image.csv", "per_class.csv", "per_class.md", "normals_per_tool.csv",
-                "summary.json")
+                "isolation.csv", "summary.json")
 CHECKPOINT_FOLDERS = ("pred", "gt", "examples")
 
 
@@ -233,6 +235,10 @@ def evaluate_folders(
     from tqdm import tqdm
 
     config = configure(EvalConfig, config, **settings)
+    if config.isolation != "none":
+        raise ValueError(f"isolation {config.isolation!r} changes what a model sees; it applies "
+                         "to checkpoint evaluations (--checkpoint RUN --data DIR), not to "
+                         "label-PNG folders")
     pairs = pair_label_folders(pred_dir, gt_dir)
     if config.limit is not None:
         pairs = pairs[: config.limit]
@@ -256,22 +262,25 @@ def evaluate_folders(
 # --- a checkpoint end to end ----------------------------------------------------------------
 
 
-def _write_rgb_png(path: Path, rgb: np.ndarray) -> None:
+def write_rgb_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
+    """Write an RGB uint8 image [H, W, 3] as a PNG, atomically."""
     from PIL import Image
 
+    path = Path(path)
     with atomic_path(path) as tmp:
         Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(tmp, "PNG")
+    return path
 
 
 def _save_example(
     folder: Path, name: str, image, label: np.ndarray, pred: np.ndarray, normals
 ) -> None:
     rgb = (image.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-    _write_rgb_png(folder / f"{name}_rgb.png", rgb)
-    _write_rgb_png(folder / f"{name}_gt.png", colorize_labels(label))
-    _write_rgb_png(folder / f"{name}_pred.png", colorize_labels(pred))
+    write_rgb_png(folder / f"{name}_rgb.png", rgb)
+    write_rgb_png(folder / f"{name}_gt.png", colorize_labels(label))
+    write_rgb_png(folder / f"{name}_pred.png", colorize_labels(pred))
     if normals is not None:
-        _write_rgb_png(folder / f"{name}_normals.png", colorize_normals(normals))
+        write_rgb_png(folder / f"{name}_normals.png", colorize_normals(normals))
 
 
 def evaluate_checkpoint(
@@ -286,37 +295,62 @@ def evaluate_checkpoint(
     Frames go through the run's own data settings (centre crop, size, normal source) without
     augmentation; the exported ground truth is the same crop, so both folders pair by name and
     size for the official scorer. ``config`` and/or ``settings`` (:class:`EvalConfig` fields:
-    ``split``, ``weights``, ``device``, ...) choose what is run; ``out_dir`` defaults to
-    ``<run_dir>/eval-<split>``.
+    ``split``, ``weights``, ``device``, ``isolation``, ...) choose what is run; ``out_dir``
+    defaults to ``<run_dir>/eval-<split>`` (``eval-<split>-<isolation>`` with isolation).
+
+    With ``isolation`` (``oracle``, ``gdino-name``, ``gdino-generic``) each full frame has its
+    object composited onto gray before the crop (:class:`segmentation.isolation.IsolatedFrames`);
+    the ground truth is the frame's own, ``isolation.csv`` records each frame's box and source.
     """
     from segmentation.checkpoint import load_run, read_run_config
+    from segmentation.deeplab import initialisation
+    from segmentation.isolation import isolation_settings, load_isolator
 
     config = configure(EvalConfig, config, **settings)
-    out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval-{config.split}"
+    isolated = config.isolation != "none"
+    default = f"eval-{config.split}" + (f"-{config.isolation}" if isolated else "")
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / default
     train_config = read_run_config(run_dir)[0]
     extra = {
         "checkpoint": str(run_dir),
         "weights": config.weights,
         "arch": train_config.arch,
+        "init": initialisation(train_config),
         "data": str(data_dir),
         "split": config.split,
         "crop": train_config.crop,
         "size": train_config.size,
+        "isolation": isolation_settings(config.isolation, config.isolator),
     }
     with open_output(out, EVAL):
         device = resolve_device(config.device)
         model, train_config = load_run(run_dir, device, config.weights)
+        isolator = load_isolator(config.isolation, config.isolator, device)
         _start(out, config, CHECKPOINT_FOLDERS, **extra)
-        scorer, normal_scorer = _run_checkpoint(model, train_config, data_dir, out, config,
-                                                device)
+        scorer, normal_scorer, records = _run_checkpoint(model, train_config, data_dir, out,
+                                                         config, device, isolator)
+        if isolated:
+            write_text(out / "isolation.csv", _csv_text(
+                [{"image": name, **_flat_record(record)} for name, record in records.items()]))
+            extra["isolation"]["fallbacks"] = sum(
+                r["source"] == "fallback" for r in records.values())
         return write_outputs(out, scorer, normal_scorer, **extra)
+
+
+def _flat_record(record: dict[str, Any]) -> dict[str, Any]:
+    """An isolation record as CSV columns (the box as x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = record["box"] or (None,) * 4
+    return {"source": record["source"], "prompt": record["prompt"], "x0": x0, "y0": y0,
+            "x1": x1, "y1": y1, **{k: record[k] for k in ("score", "detections", "mask_pixels",
+                                                          "warning")}}
 
 
 def _run_checkpoint(
     model: Any, train_config: Any, data_dir: str | os.PathLike[str], out: Path,
-    config: EvalConfig, device: Any,
-) -> tuple[SegmentationScorer, NormalScorer | None]:
-    """Predict a split with a run's model, writing label PNGs and examples; score them."""
+    config: EvalConfig, device: Any, isolator: Any = None,
+) -> tuple[SegmentationScorer, NormalScorer | None, dict[str, dict[str, Any]]]:
+    """Predict a split with a run's model, writing label PNGs and examples; score them. Returns
+    the scorers and, with an ``isolator``, each frame's isolation record."""
     import dataclasses
 
     import torch
@@ -324,9 +358,13 @@ def _run_checkpoint(
     from tqdm import tqdm
 
     from segmentation.data import UMDSegmentationDataset
+    from segmentation.isolation import IsolatedFrames
 
     data_config = dataclasses.replace(train_config, max_frames=None)
-    dataset = UMDSegmentationDataset(data_dir, config.split, data_config, augment=False)
+    if isolator is None:
+        dataset = UMDSegmentationDataset(data_dir, config.split, data_config, augment=False)
+    else:
+        dataset = IsolatedFrames(data_dir, config.split, data_config, isolator)
     if config.limit is not None:
         dataset.frames = dataset.frames[: config.limit]
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=0)
@@ -362,4 +400,4 @@ def _run_checkpoint(
                     examples.append((name, batch["image"][i], label, preds[i], pred_n))
     for example in examples:
         _save_example(out / "examples", *example)
-    return scorer, normal_scorer
+    return scorer, normal_scorer, getattr(dataset, "records", {})

@@ -180,7 +180,7 @@ def grasp_packet(
     notes = []
     point = z = source = None
     if depth is None or intrinsics is None:
-        notes.append("no depth or intrinsics given: point unknown")
+        notes.append("no depth or intrinsics given: the 3-D point needs depth")
     else:
         depth = np.asarray(depth, dtype=np.float32)
         if depth.shape != shape:

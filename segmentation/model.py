@@ -158,7 +158,8 @@ def build_model(config: ModelConfig) -> nn.Module:
     """The model named by ``config.arch``: ``dinov2-decoder`` (default) or ``deeplabv3``."""
     if config.arch == "dinov2-decoder":
         backbone = load_backbone(
-            config.backbone, taps=tuple(config.taps), allow_download=config.allow_download
+            config.backbone, taps=tuple(config.taps), norm=config.tap_norm,
+            allow_download=config.allow_download,
         )
         return AffordanceDecoderModel(backbone, config)
     if config.arch == "deeplabv3":

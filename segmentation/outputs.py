@@ -43,6 +43,7 @@ EVAL = "segment eval"
 PREDICT = "segment predict"
 REPORT = "segment report"
 NORMALS = "segment normals"
+PROTOCOL = "segment run"
 
 
 @contextlib.contextmanager

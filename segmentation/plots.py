@@ -23,7 +23,7 @@ import numpy as np
 from affprobe.figures import figure_and_axes, new_figure, save_figure
 from affprobe.taxonomy import AFFORDANCES
 from segmentation.palette import PALETTE
-from segmentation.published import M2F_AFF_MEAN, PUBLISHED_PER_CLASS
+from segmentation.published import M2F_AFF, M2F_AFF_MEAN
 
 PANELS = (
     ("val_loss", "validation loss"),
@@ -92,15 +92,15 @@ def plot_per_class(
     """Fig. 3: per-class Jaccard bars of each measured model beside published M2F-AFF.
 
     ``groups`` are :class:`segmentation.report.RunGroup` (``load_groups({label: [eval_dir]})``);
-    several summaries in a group draw their std as error bars.
+    several summaries in a group draw their sample std (ddof 1) as error bars.
     """
     fig, (ax,) = figure_and_axes(ax, width=9, height=3.6, layout=None)
     series = []
     for g in groups:
         stats = [g.stat("per_class", cls, "jaccard") for cls in AFFORDANCES]
         series.append((g.label, [m for m, _ in stats], [s for _, s in stats], len(g.summaries)))
-    m2f = PUBLISHED_PER_CLASS["M2F-AFF (published)"]
-    series.append((f"M2F-AFF (published, mean {M2F_AFF_MEAN:.2f})", list(m2f), [0.0] * 7, 1))
+    series.append((f"M2F-AFF [3] (published, paper Fig. 3; mean {M2F_AFF_MEAN:.2f})",
+                   list(M2F_AFF.values), [0.0] * 7, 1))
     width = 0.8 / len(series)
     x = np.arange(len(AFFORDANCES))
     for i, (label, means, stds, n) in enumerate(series):
@@ -108,7 +108,7 @@ def plot_per_class(
             x + (i - (len(series) - 1) / 2) * width,
             np.nan_to_num(means),
             width,
-            yerr=stds if n > 1 else None,
+            yerr=np.nan_to_num(stds) if n > 1 else None,
             capsize=2,
             label=label,
             color=None if i < len(series) - 1 else "0.6",

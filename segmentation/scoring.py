@@ -400,5 +400,5 @@ class NormalScorer:
             "constant_baseline": base.as_dict(),
             "images": len(self.images),
             "tools": int(tool_means.size),
-            "per_tool_mean_std": float(scored.std()) if scored.size else math.nan,
+            "per_tool_mean_std": float(scored.std(ddof=1)) if scored.size > 1 else math.nan,
         }

@@ -129,18 +129,21 @@ def _from_worker(err: Exception) -> Exception:
     return plain if one_line(plain) is not None else err
 
 
-def _check_resume(config: TrainConfig, run_dir: Path) -> dict:
-    stored, info = read_run_config(run_dir)
-    differ = [
-        f.name
+def changed_settings(stored: TrainConfig, config: TrainConfig) -> str:
+    """The settings that differ and change what is trained (not ``RESUMABLE_CHANGES``), as
+    ``"lr 0.001 -> 0.0001, ..."``; empty when a run of ``stored`` can continue as ``config``."""
+    return ", ".join(
+        f"{f.name} {getattr(stored, f.name)!r} -> {getattr(config, f.name)!r}"
         for f in dataclasses.fields(TrainConfig)
         if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(config, f.name)
-    ]
+    )
+
+
+def _check_resume(config: TrainConfig, run_dir: Path) -> dict:
+    stored, info = read_run_config(run_dir)
+    differ = changed_settings(stored, config)
     if differ:
-        raise ValueError(
-            f"cannot resume {run_dir}: settings differ from the stored run: "
-            + ", ".join(f"{k} {getattr(stored, k)!r} -> {getattr(config, k)!r}" for k in differ)
-        )
+        raise ValueError(f"cannot resume {run_dir}: settings differ from the stored run: {differ}")
     return info
 
 

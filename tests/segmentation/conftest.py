@@ -3,7 +3,9 @@
 Every test runs with ``AFFPROBE_CACHE`` pointing at the session's private cache (``seg_cache``,
 shared with the doctests, so the tiny random DINOv2 is built once) and on one torch thread (the
 test machines have few cores, shared with other jobs). Runs are tiny: the tiny backbone under
-a narrow decoder, trained here or saved untrained in the trainer's run format.
+a narrow decoder, trained here or saved untrained in the trainer's run format. The isolation
+models are tiny random SAM and Grounding DINO checkpoints saved with their processors, as on
+the hub (the detector's BERT vocabulary is written here).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 from affprobe.device import torch_threads
 from affprobe.runfolder import mark_folder
 from affprobe.synth import render_dataset
+from affprobe.taxonomy import CATEGORIES as UMD_CATEGORIES
 from segmentation.checkpoint import save_weights
 from segmentation.config import TrainConfig
 from segmentation.model import build_model
@@ -145,3 +148,74 @@ def write_pairs() -> Callable[[Path, list[str], list[np.ndarray]], Path]:
         return folder
 
     return write
+
+
+@pytest.fixture(scope="session")
+def tiny_sam(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random SAM (64 px input, 16 px patches, 16 px low-resolution masks) and its processor."""
+    from transformers import SamConfig, SamImageProcessor, SamModel, SamProcessor
+
+    folder = tmp_path_factory.mktemp("tiny-sam")
+    config = SamConfig(
+        vision_config=dict(hidden_size=16, num_hidden_layers=2, num_attention_heads=2,
+                           image_size=64, patch_size=16, output_channels=16, window_size=2,
+                           global_attn_indexes=[1], num_pos_feats=8, mlp_dim=32,
+                           initializer_range=0.02),
+        prompt_encoder_config=dict(hidden_size=16, image_size=64, patch_size=16,
+                                   mask_input_channels=4),
+        mask_decoder_config=dict(hidden_size=16, mlp_dim=32, num_hidden_layers=2,
+                                 num_attention_heads=2, iou_head_hidden_dim=16),
+    )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        SamModel(config).save_pretrained(folder)
+    SamProcessor(SamImageProcessor(
+        size={"longest_edge": 64}, pad_size={"height": 64, "width": 64},
+        mask_size={"longest_edge": 16}, mask_pad_size={"height": 16, "width": 16},
+    )).save_pretrained(folder)
+    return folder
+
+
+def _bert_vocab(path: Path, words: list[str]) -> Path:
+    """A BERT vocabulary whose special ids are bert-base-uncased's: Grounding DINO hard-codes
+    [CLS] 101, [SEP] 102, '.' 1012 and '?' 1029 to split the prompt into phrases."""
+    vocab = ["[PAD]", *(f"[unused{i}]" for i in range(99)), "[UNK]", "[CLS]", "[SEP]", "[MASK]"]
+    for token, index in ((".", 1012), ("?", 1029)):
+        vocab += [f"[unused{i}]" for i in range(len(vocab), index)] + [token]
+    path.write_text("\n".join(vocab + words) + "\n", encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_gdino(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random Grounding DINO (Swin with 8 channels, a 1-layer BERT, 10 queries) and its
+    processor (shortest side 64, longest 100), with a local vocabulary of the prompts' words."""
+    from transformers import (
+        BertTokenizer,
+        GroundingDinoConfig,
+        GroundingDinoForObjectDetection,
+        GroundingDinoImageProcessor,
+        GroundingDinoProcessor,
+    )
+
+    folder = tmp_path_factory.mktemp("tiny-gdino")
+    words = ["a", "an", "handheld", "tool", "utensil", "implement", *UMD_CATEGORIES]
+    tokenizer = BertTokenizer(str(_bert_vocab(folder / "vocab.txt", words)), do_lower_case=True)
+    config = GroundingDinoConfig(
+        backbone_config=dict(model_type="swin", embed_dim=8, depths=[1, 1, 1, 1],
+                             num_heads=[1, 1, 1, 1], window_size=4, image_size=64,
+                             out_features=["stage2", "stage3", "stage4"], out_indices=[2, 3, 4]),
+        text_config=dict(model_type="bert", vocab_size=1030 + len(words), hidden_size=16,
+                         num_hidden_layers=1, num_attention_heads=2, intermediate_size=32,
+                         max_position_embeddings=64),
+        d_model=32, encoder_layers=1, decoder_layers=2, encoder_ffn_dim=16, decoder_ffn_dim=16,
+        encoder_attention_heads=2, decoder_attention_heads=2, num_queries=10, max_text_len=32,
+        encoder_n_points=1, decoder_n_points=1,
+    )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        GroundingDinoForObjectDetection(config).save_pretrained(folder)
+    processor = GroundingDinoProcessor(
+        GroundingDinoImageProcessor(size={"shortest_edge": 64, "longest_edge": 100}), tokenizer)
+    processor.save_pretrained(folder)
+    return folder

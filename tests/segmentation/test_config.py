@@ -28,6 +28,7 @@ from segmentation.config import (
     ReportConfig,
     TrainConfig,
 )
+from segmentation.protocol import ProtocolConfig
 
 #: Each command, the config its flags come from, and the arguments it requires.
 COMMANDS = {
@@ -38,6 +39,7 @@ COMMANDS = {
     "normals": (NormalsConfig, ["d.png", "--out", "o"]),
     "normals-audit": (AuditConfig, ["--data", "umd"]),
     "synth": (SynthConfig, ["--out", "s"]),
+    "run": (ProtocolConfig, ["--data", "umd", "--out", "run"]),
 }
 
 
@@ -62,7 +64,8 @@ def test_every_config_field_has_a_flag_and_its_default(commands, command):
     # With only the required arguments, the config is the dataclass's defaults.
     args = parser.parse_args(required)
     config = train_config(spec, args) if command == "train" else config_from_arguments(spec, args)
-    expected = config_class(out="run") if command == "train" else config_class()
+    expected = {"train": lambda: TrainConfig(out="run"),
+                "run": lambda: ProtocolConfig(data="umd", out="run")}.get(command, config_class)()
     assert config == expected
 
 
@@ -103,6 +106,22 @@ def test_config_round_trips_through_run_json(tmp_path):
     config = TrainConfig(data="umd", out=str(tmp_path), taps=(1, 4, 7, 10),
                          intrinsics=(1.0, 2.0, 3.0, 4.0), augmentation=AugmentConfig(flip_prob=0))
     assert config_from_dict(json.loads(json.dumps(to_jsonable(config)))) == config
+
+
+def test_a_run_recorded_without_the_newer_settings_loads_as_it_was_trained(make_run,
+                                                                          eval_scenes, tmp_path):
+    """A run.json without ``tap_norm`` or ``split_seed``: raw taps, carve-out by its own seed."""
+    from segmentation.checkpoint import load_run
+
+    run = make_run(tmp_path / "old", eval_scenes, seed=7)
+    record = json.loads((run / "run.json").read_text())
+    assert record["config"]["tap_norm"] is True and record["config"]["split_seed"] == 0
+    for key in ("tap_norm", "split_seed"):
+        del record["config"][key]
+    (run / "run.json").write_text(json.dumps(record))
+    model, config = load_run(run)
+    assert config.tap_norm is False and not model.backbone.norm
+    assert config.split_seed == config.seed == 7
 
 
 @pytest.mark.parametrize(

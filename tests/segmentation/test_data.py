@@ -33,6 +33,25 @@ def test_carve_out_is_seeded_disjoint_and_30_percent(synth):
     assert not test & {i for i, _ in official}
 
 
+def test_the_carve_out_and_class_weights_follow_the_split_seed_not_the_run_seed(synth):
+    """Seeds 41/42/43 train on the same frames with the same class weights (the paper varies
+    only the training seed); another split seed draws another carve-out."""
+
+    def carve_out(**settings) -> tuple[list[tuple[str, str]], list[float]]:
+        ds = UMDSegmentationDataset(synth, "train", DataConfig(crop=84, size=84, **settings))
+        frames = [(f.instance, f.frame) for f in ds.frames]
+        return frames, class_weights(*ds.pixel_counts()).tolist()
+
+    frames, weights = carve_out(seed=41)
+    assert DataConfig().split_seed == 0
+    for seed in (42, 43):
+        assert carve_out(seed=seed) == (frames, weights)
+    assert frames == [(f.instance, f.frame)
+                      for f in split_frames(UMDDataset(synth), "train", seed=0)]
+    other_frames, other_weights = carve_out(seed=41, split_seed=1)
+    assert other_frames != frames and other_weights != weights
+
+
 def test_item_is_the_centre_crop_of_the_files(synth):
     config = DataConfig(crop=84, size=84)
     ds = UMDSegmentationDataset(synth, "val", config)

@@ -12,7 +12,7 @@ from segmentation.model import AffordanceDecoderModel, build_model, trained_para
 
 
 def test_taps_are_block_outputs_without_cls_and_registers():
-    backbone = load_backbone("tiny")
+    backbone = load_backbone("tiny", norm=False)
     captured = {}
     hooks = [
         layer.register_forward_hook(lambda _m, _i, out, k=k: captured.__setitem__(k, out))
@@ -32,6 +32,28 @@ def test_taps_are_block_outputs_without_cls_and_registers():
         torch.testing.assert_close(tap, expected, rtol=0, atol=0)
     # row-major patch order: the patch at row 1, column 3 is token 5 + 1 * 5 + 3
     torch.testing.assert_close(taps[0][:, :, 1, 3], captured[2][:, 5 + 8], rtol=0, atol=0)
+
+
+def test_normed_taps_are_the_final_layernorm_of_the_block_outputs():
+    """``tap_norm`` (the default) applies the backbone's final LayerNorm to hidden_states[k + 1],
+    as transformers' own Dinov2WithRegistersBackbone does with ``apply_layernorm``."""
+    from transformers import Dinov2WithRegistersBackbone, Dinov2WithRegistersModel
+
+    assert ModelConfig().tap_norm and build_model(ModelConfig(backbone="tiny")).backbone.norm
+    taps = load_backbone("tiny")(x := torch.rand(2, 3, 56, 70))
+    raw = Dinov2WithRegistersModel.from_pretrained(tiny_backbone_dir()).eval()
+    with torch.no_grad():
+        hidden = raw(pixel_values=x, output_hidden_states=True).hidden_states
+        hf = Dinov2WithRegistersBackbone.from_pretrained(
+            tiny_backbone_dir(), out_features=[f"stage{k + 1}" for k in (2, 5, 8, 11)],
+            apply_layernorm=True, reshape_hidden_states=True).eval()(x).feature_maps
+    for k, tap, reference in zip((2, 5, 8, 11), taps, hf, strict=True):
+        tokens = torch.nn.functional.layer_norm(hidden[k + 1], (32,), raw.layernorm.weight,
+                                                raw.layernorm.bias, raw.config.layer_norm_eps)
+        expected = tokens[:, 5:].transpose(1, 2).reshape(2, 32, 4, 5)
+        torch.testing.assert_close(tap, expected, rtol=0, atol=1e-6)
+        torch.testing.assert_close(tap, reference, rtol=0, atol=1e-6)
+        assert not torch.allclose(tap, hidden[k + 1][:, 5:].transpose(1, 2).reshape(2, 32, 4, 5))
 
 
 def test_backbone_frozen_in_eval_and_without_graph(narrow):

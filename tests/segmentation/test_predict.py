@@ -1,8 +1,10 @@
-"""`segment predict` and ``predict_file``: maps back onto the frame, packets on the mask, files."""
+"""`segment predict`: maps back onto the image, packets on the mask, files; images of any size,
+folders, isolation before the network."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +15,8 @@ from segmentation.checkpoint import load_run
 from segmentation.collapse import collapse
 from segmentation.data import UMDSegmentationDataset
 from segmentation.evaluate import read_label_png
-from segmentation.predict import predict_file
+from segmentation.isolation import GENERIC_PROMPT, Detector, Segmenter, choose_box, composite
+from segmentation.predict import predict_file, predict_maps, read_image
 
 
 @pytest.mark.slow
@@ -82,3 +85,150 @@ def test_predict_rejects_unknown_task_and_mismatched_depth(eval_scenes, narrow_r
     code, _, err = segment(["predict", str(frame), "--checkpoint", str(narrow_run), "--depth",
                             str(tmp_path / "d.npy")])
     assert code == 2 and "is 10x10 but image" in err
+
+
+@pytest.fixture(scope="module")
+def odd_images(eval_scenes, tmp_path_factory) -> Path:
+    """A folder of images of odd sizes made from a synthetic frame: 517 x 333 (a JPEG),
+    333 x 517 portrait and a 61 x 75 greyscale PNG (width x height)."""
+    folder = tmp_path_factory.mktemp("odd-images")
+    frame = Image.open(next(iter((eval_scenes / "tools" / "mug_02").glob("*_rgb.jpg"))))
+    frame.resize((517, 333), Image.Resampling.BICUBIC).save(folder / "wide.jpg", quality=95)
+    frame.resize((333, 517), Image.Resampling.BICUBIC).save(folder / "tall.png")
+    frame.convert("L").resize((61, 75)).save(folder / "grey.png")
+    (folder / "notes.txt").write_text("not an image")
+    return folder
+
+
+def _square_window(height: int, width: int) -> tuple[int, int, int]:
+    side = min(height, width)
+    return (width - side) // 2, (height - side) // 2, side
+
+
+def test_predict_maps_fits_any_image_as_its_largest_centred_square(narrow_run):
+    model, config = load_run(narrow_run)
+    rgb = np.random.default_rng(0).integers(0, 256, (517, 333, 3), dtype=np.uint8)
+    seen: dict = {}
+    hooks = [model.register_forward_pre_hook(lambda _m, args: seen.__setitem__("in", args[0])),
+             model.register_forward_hook(lambda _m, _a, out: seen.__setitem__("out", out))]
+    try:
+        maps = predict_maps(model, rgb, config.crop, config.size, fit="square")
+    finally:
+        for hook in hooks:
+            hook.remove()
+    x0, y0, side = maps.window
+    assert (x0, y0, side) == _square_window(517, 333) == (0, 92, 333) and maps.fit == "square"
+    # The network input is the square resized with antialiasing (PIL's bilinear filter, to
+    # within PIL's rounding to 8 bits).
+    square = Image.fromarray(rgb[y0 : y0 + side, x0 : x0 + side])
+    reference = np.asarray(square.resize((56, 56), Image.Resampling.BILINEAR)) / 255.0
+    np.testing.assert_allclose(seen["in"][0].permute(1, 2, 0).numpy(), reference, atol=0.004)
+    # Back on the image: the output upsampled to the square, zero elsewhere.
+    up = torch.nn.functional.interpolate(torch.sigmoid(seen["out"]["logits"]), (side, side),
+                                         mode="bilinear", align_corners=False)[0].numpy()
+    np.testing.assert_allclose(maps.probabilities[:, y0 : y0 + side, x0 : x0 + side], up,
+                               atol=1e-6)
+    assert not maps.probabilities[:, :y0].any() and not maps.probabilities[:, y0 + side :].any()
+    with pytest.raises(ValueError, match="fit it as the largest centred square"):
+        predict_maps(model, rgb[:40, :40], config.crop, config.size, fit="crop")
+
+
+@pytest.mark.slow
+def test_segment_predict_on_a_folder_of_images_of_any_size(narrow_run, odd_images, segment,
+                                                          tmp_path):
+    out = tmp_path / "zero-shot"
+    code, stdout, err = segment(["predict", str(odd_images), "--checkpoint", str(narrow_run),
+                                 "--task", "grasp,contain", "--tau", "0.005", "--sheet-rows",
+                                 "2", "--out", str(out)])
+    assert code == 0, err
+    printed = json.loads(stdout)["images"]
+    names = ["grey.png", "tall.png", "wide.jpg"]  # sorted; notes.txt is not an image
+    assert [Path(p["image"]).name for p in printed] == names
+    model, config = load_run(narrow_run)
+    for shown, name in zip(printed, names, strict=True):
+        rgb = read_image(odd_images / name)
+        height, width = rgb.shape[:2]
+        x0, y0, side = _square_window(height, width)
+        assert shown["fit"] == "square"
+        assert shown["window"] == {"x0": x0, "y0": y0, "side": side}
+        maps = predict_maps(model, rgb, config.crop, config.size, fit="square")
+        stem = Path(name).stem
+        np.testing.assert_array_equal(read_label_png(out / f"{stem}_labels.png"), maps.labels)
+        assert Image.open(out / f"{stem}_overlay.png").size == (width, height)
+        assert [p["task"] for p in shown["packets"]] == ["grasp", "contain"]
+        for packet in shown["packets"]:
+            u, v = packet["pixel"]
+            assert maps.probabilities[packet["class_id"] - 1, v, u] > 0.005
+            assert x0 <= u < x0 + side and y0 <= v < y0 + side
+            assert packet["point"] is None and "the 3-D point needs depth" in packet["message"]
+            assert np.linalg.norm(packet["normal"]) == pytest.approx(1.0, abs=1e-6)
+        assert json.loads((out / f"{stem}_packets.json").read_text()) == shown
+    assert sorted(p.name for p in out.glob("contact_sheet_*.png")) == [
+        "contact_sheet_01.png", "contact_sheet_02.png"]
+    assert json.loads((out / "run.json").read_text())["images"] == [
+        str(odd_images / name) for name in names]
+    # Predicted again into the folder, for one image: the earlier outputs are gone.
+    code, stdout, _ = segment(["predict", str(odd_images / "wide.jpg"), "--checkpoint",
+                               str(narrow_run), "--out", str(out)])
+    assert code == 0 and Path(json.loads(stdout)["image"]).name == "wide.jpg"
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "contact_sheet_01.png", "wide_labels.png", "wide_overlay.png"]
+
+
+@pytest.mark.slow
+def test_segment_predict_isolates_the_object_before_the_network(
+    narrow_run, odd_images, tiny_sam, tiny_gdino, segment, tmp_path
+):
+    out = tmp_path / "isolated"
+    code, stdout, err = segment(["predict", str(odd_images / "tall.png"), str(odd_images /
+                                 "wide.jpg"), "--checkpoint", str(narrow_run), "--isolation",
+                                 "gdino-generic", "--segmenter", str(tiny_sam), "--detector",
+                                 str(tiny_gdino), "--box-threshold", "0", "--out", str(out)])
+    assert code == 0, err
+    model, config = load_run(narrow_run)
+    detector = Detector(str(tiny_gdino), box_threshold=0.0)
+    segmenter = Segmenter(str(tiny_sam))
+    for shown in json.loads(stdout)["images"]:
+        path = Path(shown["image"])
+        rgb = read_image(path)
+        found = detector(rgb, GENERIC_PROMPT)
+        best = found[choose_box([d.box for d in found], [d.score for d in found])]
+        isolated = composite(rgb, segmenter(rgb, best.box))
+        record = shown["isolation"]
+        assert record["prompt"] == GENERIC_PROMPT and record["source"] == "detector"
+        assert record["box"] == [round(v, 3) for v in best.box]
+        np.testing.assert_array_equal(np.asarray(Image.open(out / f"{path.stem}_isolated.png")),
+                                      isolated)
+        maps = predict_maps(model, isolated, config.crop, config.size, fit="square")
+        np.testing.assert_array_equal(read_label_png(out / f"{path.stem}_labels.png"),
+                                      maps.labels)
+    assert json.loads((out / "run.json").read_text())["isolation"]["regime"] == "gdino-generic"
+
+
+def test_read_image_turns_a_photo_upright_by_its_exif_orientation(tmp_path):
+    rgb = np.random.default_rng(1).integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display"
+    Image.fromarray(rgb).save(tmp_path / "photo.png", exif=exif.tobytes())
+    np.testing.assert_array_equal(read_image(tmp_path / "photo.png"), np.rot90(rgb, -1))
+
+
+def test_predict_refuses_what_it_cannot_do_in_one_line(narrow_run, odd_images, segment,
+                                                       tmp_path):
+    base = ["predict", str(odd_images / "wide.jpg"), "--checkpoint", str(narrow_run)]
+    cases = {
+        "takes its box from the ground truth": ["--isolation", "oracle"],
+        "give it with --object-name": ["--isolation", "gdino-name"],
+        "a depth map goes with a single image; 3 images": [
+            "--depth", str(tmp_path / "d.npy")],
+    }
+    for needle, extra in cases.items():
+        argv = [*base, *extra]
+        if "--depth" in extra:
+            argv[1] = str(odd_images)
+        code, _, err = segment(argv)
+        assert code == 2 and needle in err and err.count("\n") == 1, err
+    (tmp_path / "wide.png").write_bytes((odd_images / "tall.png").read_bytes())
+    code, _, err = segment([base[0], str(tmp_path / "wide.png"), *base[1:]])
+    assert code == 2 and "share the stem 'wide'" in err
+    assert not any(tmp_path.glob("*/run.json"))

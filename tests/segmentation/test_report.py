@@ -1,11 +1,13 @@
-"""`segment report` and the figures: mean ± std over seeds, published columns, Fig. 3 / Fig. 4,
-and plot functions that draw into a given axes."""
+"""`segment report` and the figures: mean ± sample std over seeds, published rows and columns
+with their sources, Tab. 1 / Fig. 2 from the training runs, Fig. 3 / Fig. 4, the random-init
+label of a DeepLabV3 control, and plot functions that draw into a given axes."""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
+import statistics
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from PIL import Image
 from affprobe.figures import new_figure
 from segmentation.evaluate import evaluate_checkpoint, evaluate_folders
 from segmentation.plots import plot_curves, plot_examples, plot_per_class
-from segmentation.published import PUBLISHED_PER_CLASS, PUBLISHED_TAB2
+from segmentation.published import M2F_AFF, PUBLISHED_PER_CLASS, PUBLISHED_TAB2
 from segmentation.report import load_groups, write_report
 
 
@@ -45,18 +47,36 @@ def test_report_tables_show_mean_and_std_over_seeds(segment, write_pairs, tmp_pa
     tab3 = (tmp_path / "rep" / "tab3_per_class.md").read_text()
     cut = [s["per_class"]["cut"]["jaccard"] for s in evals]
     cut_row = tab3.split("| cut |")[1].splitlines()[0]
-    assert f"| cut | {np.mean(cut):.2f} ± {np.std(cut):.2f} | " in tab3
+    # Sample std (ddof 1), not numpy's population default.
+    assert f"| cut | {np.mean(cut):.2f} ± {statistics.stdev(cut):.2f} | " in tab3
+    assert statistics.stdev(cut) != pytest.approx(np.std(cut))
     # The published columns sit in the row of their class (cut is label 2).
-    assert f"| {PUBLISHED_PER_CLASS['M2F-AFF (published)'][1]:.2f} |" in cut_row
+    assert f"| {M2F_AFF.values[1]:.2f} |" in cut_row
     assert tab3.splitlines()[1] == "|---" + "|---:" * (1 + len(PUBLISHED_PER_CLASS)) + "|"
     tab2 = list(csv.reader((tmp_path / "rep" / "tab2_main.csv").open()))
-    assert tab2[1 : 1 + len(PUBLISHED_TAB2)] == [list(row) for row in PUBLISHED_TAB2]
+    assert tab2[1 : 1 + len(PUBLISHED_TAB2)] == [[r.method, r.jaccard, r.fbeta]
+                                                 for r in PUBLISHED_TAB2]
     assert tab2[-1][0] == "ours (2 runs)"
     assert r"\begin{tabular}{lrr}" in (tmp_path / "rep" / "tab2_main.tex").read_text()
-    report = (tmp_path / "rep" / "report.md").read_text()
-    assert report.startswith("**Tab. 2 style: aff-seg-eval protocol") and "**Tab. 4 style" in report
+    report = (tmp_path / "rep" / "REPORT.md").read_text()
+    assert report.startswith("# Segmentation report\n\n**Tab. 2 style: aff-seg-eval protocol")
+    # Every table states the std convention; each published row and column its source.
+    assert report.count("sample standard deviation (ddof 1)") == 3  # Tab. 2, 3, 4
+    for row in PUBLISHED_TAB2:
+        assert f"- {row.method}: {row.source}\n" in report
+    for column in PUBLISHED_PER_CLASS:
+        assert f"- {column.name}: {column.source}\n" in report
+    assert f"M2F-AFF: {M2F_AFF.source}" in report  # under Fig. 3 too
+    assert "Tab. 1" not in report  # folder evaluations name no training run
     assert Image.open(tmp_path / "rep" / "fig3_per_class.png").size[0] > 100
     assert not (tmp_path / "rep" / "fig4_examples.png").exists()  # folder evals have no examples
+    # A report written again into its folder leaves no file of an earlier one (with Tab. 5).
+    stale = [tmp_path / "rep" / name for name in ("tab5_isolation.md", "fig4_examples.png")]
+    for path in stale:
+        path.write_text("an earlier report's")
+    assert segment(["report", "--run", f"ours={tmp_path / 'ev0'},{tmp_path / 'ev1'}",
+                    "--out", str(tmp_path / "rep")])[0] == 0
+    assert not any(path.exists() for path in stale)
     code, _, err = segment(["report", "--run", "ours", "--out", str(tmp_path / "r2")])
     assert code == 2 and "LABEL=DIR" in err
 
@@ -112,3 +132,31 @@ def test_plot_examples_fills_a_grid_of_axes(tmp_path):
     assert axes[3].texts[0].get_text() == "no normals"
     assert [ax.get_title() for ax in axes[:4]] == ["RGB", "Ground truth", "Prediction",
                                                    "Predicted normals"]
+
+
+def test_a_deeplabv3_control_from_random_weights_is_labelled_so_in_every_table_and_figure():
+    """The paper's control is fine-tuned from pretrained weights: a control trained without
+    --deeplab-weights is labelled "random init" (with a note) everywhere, a pretrained one not."""
+    from types import SimpleNamespace
+
+    from segmentation.config import TrainConfig
+    from segmentation.deeplab import initialisation
+    from segmentation.report import RANDOM_INIT_NOTE, table_main, table_per_class
+
+    assert initialisation(TrainConfig(arch="deeplabv3")) == "random init"
+    assert initialisation(TrainConfig(arch="deeplabv3", deeplab_weights="r50.pth")) == "pretrained"
+    assert initialisation(TrainConfig()) is None
+
+    def control(init: str) -> SimpleNamespace:
+        per_class = {"grasp": {"jaccard": 50.0}}
+        return SimpleNamespace(summary={"arch": "deeplabv3", "init": init, "jaccard": 50.0,
+                                        "fbeta": 60.0, "per_class": per_class})
+
+    for init, labelled in (("random init", True), ("pretrained", False)):
+        groups = load_groups({"DeepLabV3 control": [control(init)]})
+        label = "DeepLabV3 control (random init)" if labelled else "DeepLabV3 control"
+        tab2, tab3 = table_main(groups), table_per_class(groups)
+        assert tab2.rows[-1][0] == label and tab3.header[1] == label
+        assert (RANDOM_INIT_NOTE in tab2.notes) == labelled == (RANDOM_INIT_NOTE in tab3.notes)
+        if labelled:  # Fig. 3's legend
+            assert plot_per_class(groups).axes[0].get_legend_handles_labels()[1][0] == label

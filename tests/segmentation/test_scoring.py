@@ -9,6 +9,7 @@ confusion matrix per class, as the official toolkit computes TP/FP/FN.
 from __future__ import annotations
 
 import math
+import statistics
 
 import numpy as np
 import pytest
@@ -318,3 +319,6 @@ def test_per_tool_means_pool_pixels_of_each_tool():
         assert rows[tool]["mean"] == pytest.approx(np.concatenate(parts).mean(), abs=1e-4)
     summary = scorer.summary()
     assert summary["constant_baseline"]["mean"] >= 0 and summary["tools"] == 2
+    # The spread across tools is the sample std (ddof 1), as every table of both halves.
+    means = [np.concatenate(parts).mean() for parts in errors.values()]
+    assert summary["per_tool_mean_std"] == pytest.approx(statistics.stdev(means), abs=1e-4)

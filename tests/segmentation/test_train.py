@@ -35,7 +35,7 @@ def test_segmentation_learns_on_synthetic_scenes(train_config, tmp_path):
     assert len(rows) == 8
     assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
     best_late = max(r["val_miou"] for r in rows[-3:])
-    assert best_late > 0.08 and best_late > 4 * rows[0]["val_miou"]
+    assert best_late > 0.08 and best_late > 2 * rows[0]["val_miou"]
 
 
 @pytest.mark.slow

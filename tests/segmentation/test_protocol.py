@@ -1,0 +1,203 @@
+"""`segment run`: the paper's five trainings, their evaluations and every table and figure from
+one command; a kill at write boundaries of a training, an evaluation and the report, then the
+same command again, ends with the uninterrupted run's outputs (weights bit for bit on CPU).
+
+The protocol runs on the smallest settings that keep its structure: the tiny backbone under a
+narrow decoder at 28 px, 2 epochs for the decoder runs (so a kill can fall between two epochs of
+one training) and 1 for the DeepLabV3 control.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import statistics
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from affprobe import faults
+from affprobe.device import torch_threads
+from segmentation.cli import main
+from segmentation.epochs import BEST, LAST, METRICS
+from segmentation.protocol import REGIMES, ProtocolConfig, plan
+from segmentation.published import PUBLISHED_TAB5
+from segmentation.report import write_report
+
+pytestmark = pytest.mark.slow
+
+SETTINGS = ["--backbone", "tiny", "--detail-channels", "4,4,4,4", "--proj-channels", "8",
+            "--fusion-channels", "8", "--decoder-channels", "8,8,8,8", "--normal-hidden", "4",
+            "--crop", "56", "--size", "28", "--epochs", "2", "--control-epochs", "1",
+            "--batch-size", "4", "--lr", "0.01", "--warmup-epochs", "1", "--num-workers", "0",
+            "--normals-source", "file", "--normals-cache", "none", "--no-curves",
+            "--device", "cpu", "--examples", "2", "--no-progress"]
+TRAININGS = ["seed41", "seed42", "seed43", "no-normals-seed42", "deeplabv3-seed42"]
+REPORT_FILES = [f"{stem}.{kind}" for stem in ("tab1_settings", "tab2_main", "tab3_per_class",
+                                              "tab4_normals") for kind in ("csv", "md", "tex")]
+REPORT_FILES += ["REPORT.md", "fig2_curves.png", "fig3_per_class.png", "fig4_examples.png"]
+
+
+def _argv(data: Path, out: Path, *extra: str) -> list[str]:
+    return ["run", "--data", str(data), "--out", str(out), *SETTINGS, *extra]
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(fh)]
+
+
+def run_outputs(out: Path, trainings=TRAININGS) -> dict[str, object]:
+    """What must not depend on interruptions: the weights, metrics and evaluation tables."""
+    found: dict[str, object] = {}
+    for name in trainings:
+        run = out / "train" / name
+        for weights in (BEST, LAST):
+            found[f"train/{name}/{weights}"] = load_file(run / weights)
+        found[f"train/{name}/{METRICS}"] = _rows(run / METRICS)
+        evaluation = out / "eval" / name
+        for table in ("per_image.csv", "per_class.csv", "per_class.md"):
+            found[f"eval/{name}/{table}"] = (evaluation / table).read_text()
+        summary = json.loads((evaluation / "summary.json").read_text())
+        found[f"eval/{name}/summary"] = {k: v for k, v in summary.items()
+                                         if k not in ("checkpoint", "data")}
+    return found
+
+
+def report_outputs(folder: Path) -> dict[str, str]:
+    """The report's tables (Markdown, CSV, LaTeX) and REPORT.md."""
+    return {name: (folder / name).read_text() for name in REPORT_FILES
+            if not name.endswith(".png")}
+
+
+def assert_same(got: dict[str, object], expected: dict[str, object]) -> None:
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        if isinstance(value, dict) and value and all(torch.is_tensor(v) for v in value.values()):
+            assert got[key].keys() == value.keys(), key
+            assert all(torch.equal(got[key][k], value[k]) for k in value), key
+        else:
+            assert got[key] == value, key
+
+
+@pytest.fixture(scope="module")
+def reference(scenes: Path, seg_cache: Path, tmp_path_factory) -> Path:
+    """The uninterrupted protocol."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    with pytest.MonkeyPatch.context() as mp, torch_threads(1):
+        mp.setenv("AFFPROBE_CACHE", str(seg_cache))
+        assert main(_argv(scenes, out)) == 0
+    return out
+
+
+def test_one_command_trains_evaluates_and_reports_the_paper_protocol(reference):
+    out = reference
+    assert sorted(p.name for p in (out / "train").iterdir()) == sorted(TRAININGS)
+    assert sorted(p.name for p in (out / "eval").iterdir()) == sorted(TRAININGS)
+    assert sorted(p.name for p in (out / "report").iterdir() if not p.name.startswith(".")) \
+        == sorted([*REPORT_FILES, "run.json"])
+    records = {name: json.loads((out / "train" / name / "run.json").read_text())
+               for name in TRAININGS}
+    seeds = {name: r["config"]["seed"] for name, r in records.items()}
+    assert seeds == {"seed41": 41, "seed42": 42, "seed43": 43, "no-normals-seed42": 42,
+                     "deeplabv3-seed42": 42}
+    assert records["no-normals-seed42"]["config"]["no_normals"]
+    assert records["deeplabv3-seed42"]["config"]["arch"] == "deeplabv3"
+    assert records["deeplabv3-seed42"]["epochs_done"] == 1 and records["seed41"]["epochs_done"] == 2
+    # The seeds share the carve-out and so the class weights (split seed 0), as in the paper.
+    assert len({json.dumps([r["class_weights"], r["frames"]]) for r in records.values()}) == 1
+    assert json.loads((out / "run.json").read_text())["kind"] == "segment run"
+    report = (out / "report" / "REPORT.md").read_text()
+    tab2 = list(csv.reader((out / "report" / "tab2_main.csv").open()))
+    summaries = [json.loads((out / "eval" / f"seed{s}" / "summary.json").read_text())
+                 for s in (41, 42, 43)]
+    cells = [f"{statistics.mean(v):.2f} ± {statistics.stdev(v):.2f}"
+             for v in ([s["jaccard"] for s in summaries], [s["fbeta"] for s in summaries])]
+    assert tab2[-3] == ["Ours (multi-task, w/ normals) (3 runs)", *cells]
+    assert tab2[-1][0] == "DeepLabV3 control (random init)"
+    tab1 = list(csv.reader((out / "report" / "tab1_settings.csv").open()))
+    assert tab1[0][1:] == [f"Ours (multi-task, w/ normals), seed {s}" for s in (41, 42, 43)] + [
+        "Ours (multi-task, w/o normals), seed 42", "DeepLabV3 control (random init), seed 42"]
+    assert dict((row[0], row[-1]) for row in tab1[1:])["Batch / epochs"] == "4 / 1"
+    for heading in ("Tab. 1", "Tab. 2", "Tab. 3", "Tab. 4", "fig2_curves.png",
+                    "fig3_per_class.png", "fig4_examples.png", "random init: a DeepLabV3"):
+        assert heading in report, heading
+
+
+#: Where the chain of runs below is killed, one kill per run, each just before that write.
+KILLS = [
+    "train/seed41/epochs/epoch-0002",   # between the two epochs of a training
+    "train/seed42/last.safetensors",    # an epoch committed, the run folder not yet refreshed
+    "eval/seed41/summary.json",         # the last write of an evaluation
+    "evaluated.json",                   # an evaluation done, not yet recorded
+    "report/tab3_per_class.csv",        # inside the report
+]
+
+
+def test_kills_anywhere_then_the_same_command_give_the_uninterrupted_outputs(
+        reference, scenes, forked, tmp_path):
+    """Each run of the same command is killed at the next point of ``KILLS`` (the first write
+    there, ``AFFPROBE_FAULT=kill@<path>``) and resumes what the previous one left. The runs
+    train two of the seeds and skip the ablations (the DeepLabV3 control is the costly part),
+    so their trainings and evaluations are the reference's, and their report is the one
+    written from those."""
+    out = tmp_path / "run"
+    argv = _argv(scenes, out, "--seeds", "41,42", "--skip-ablations")
+    for where in KILLS:
+        log = tmp_path / f"{where.replace('/', '-')}.log"
+        env = {faults.ENV: f"kill@{out / where}", faults.LOG_ENV: str(log)}
+        assert forked(main, argv, env=env) == -signal.SIGKILL, where
+        assert log.read_text().splitlines()[-1].endswith(f" {out / where}")
+    assert forked(main, argv) == 0
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+    seeds = ["seed41", "seed42"]
+    assert_same(run_outputs(out, seeds), run_outputs(reference, seeds))
+    uninterrupted = write_report(
+        {"Ours (multi-task, w/ normals)": [reference / "eval" / s for s in seeds]},
+        tmp_path / "report", examples_from=reference / "eval" / "seed41",
+        config=ProtocolConfig().report)["REPORT.md"].parent
+    assert report_outputs(out / "report") == report_outputs(uninterrupted)
+
+
+def test_isolation_added_later_evaluates_the_seed42_run_per_regime_into_tab5(
+        reference, scenes, tiny_sam, tiny_gdino, segment, tmp_path):
+    """The same command with ``--isolation`` (tiny random SAM and Grounding DINO) trains and
+    evaluates nothing again, evaluates the seed-42 run once per regime and adds Tab. 5."""
+    out = tmp_path / "run"
+    shutil.copytree(reference, out, copy_function=os.link)  # a copied run folder resumes
+    code, stdout, _ = segment(_argv(scenes, out, "--isolation", ",".join(REGIMES),
+                                    "--segmenter", str(tiny_sam), "--detector", str(tiny_gdino)))
+    assert code == 0
+    assert stdout.count("trained, skipped") == 5 and stdout.count("evaluated, skipped") == 5
+    rows = list(csv.reader((out / "report" / "tab5_isolation.csv").open()))
+    tab2 = list(csv.reader((out / "report" / "tab2_main.csv").open()))
+    assert rows[1] == [PUBLISHED_TAB5[None].method, *tab2[-3][1:], PUBLISHED_TAB5[None].jaccard,
+                       PUBLISHED_TAB5[None].fbeta]
+    weights = json.loads((out / "evaluated.json").read_text())
+    for row, regime in zip(rows[2:], REGIMES, strict=True):
+        summary = json.loads((out / "eval" / f"seed42-isolation-{regime}" / "summary.json")
+                             .read_text())
+        assert summary["isolation"]["regime"] == regime
+        assert summary["checkpoint"] == str(out / "train" / "seed42")
+        assert weights[f"seed42-isolation-{regime}"]["weights"] == weights["seed42"]["weights"]
+        published = PUBLISHED_TAB5[regime]
+        assert row == [published.method, f"{summary['jaccard']:.2f}", f"{summary['fbeta']:.2f}",
+                       published.jaccard, published.fbeta]
+    assert "**Tab. 5 style: object isolation" in (out / "report" / "REPORT.md").read_text()
+
+
+def test_settings_are_checked_before_anything_is_written(scenes, segment, tmp_path):
+    code, _, err = segment(_argv(scenes, tmp_path / "a", "--isolation", "sam"))
+    assert code == 2 and "unknown isolation regime sam" in err
+    code, _, err = segment(_argv(scenes, tmp_path / "b", "--size", "30"))
+    assert code == 2 and "size 30 is not divisible by the backbone patch size 14" in err
+    code, _, err = segment(_argv(scenes, tmp_path / "c", "--deeplab-weights", "/no/such.pth"))
+    assert code == 2 and "DeepLabV3 weights file /no/such.pth does not exist" in err
+    assert not list(tmp_path.iterdir())
+    config = ProtocolConfig(data=str(scenes), out=str(tmp_path), seeds=(1,), skip_ablations=True)
+    assert [t.name for t in plan(config)[0]] == ["seed1"]
