@@ -15,12 +15,16 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
+# Both halves' demos, then one answered query joining them (reports/demo/act/).
 demo: $(STAMP)
 	$(VENV)/bin/probe demo
+	$(VENV)/bin/segment demo
+	$(VENV)/bin/affprobe demo-act
 
-# The whole suite: tests/core, tests/probing, tests/segmentation and the packages' doctests.
+# The whole suite: tests/core, tests/probing, tests/segmentation, tests/act and the packages'
+# doctests, in two worker processes (pytest-xdist), each test file whole in one worker.
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n 2 --dist loadfile
 
 # The fast tier: everything not marked slow.
 test-fast: $(STAMP)

@@ -9,6 +9,7 @@ COMMAND_MODULES = [
     "prompts.cli",
     "probing.cli_extract",
     "probing.cli_sweep",
+    "probing.cli_router",
 ]
 
 

@@ -29,8 +29,10 @@ from dataclasses import dataclass
 
 from affprobe.config import nested, option, split_list
 from affprobe.device import check_device
+from probing.families import VISION_KINDS, default_conditions, default_pool
 from probing.models import DTYPES, REGISTRY
-from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition
+from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition, condition_has_image
+from probing.transforms import CHOICES_TEXT, check_image_transform
 from prompts.splits import SPLIT_KINDS
 
 POOLS: tuple[str, ...] = ("last", "mean")
@@ -62,6 +64,7 @@ def _conditions(text: str) -> tuple[str, ...]:
 
 parse_conditions = _argument_error(_conditions)
 parse_device = _argument_error(check_device)
+parse_image_transform = _argument_error(check_image_transform)
 
 
 def _layer_list(spec: str) -> list[int]:
@@ -137,14 +140,20 @@ class ExtractConfig:
         None, required=True, metavar="DIR",
         help="the store folder (created; a compatible partial run in it is resumed)",
     )
-    conditions: tuple[str, ...] = option(
-        CONDITIONS, parse=parse_conditions, metavar="LIST",
-        help=f"comma-separated, of {', '.join(CONDITIONS + OPTIONAL_CONDITIONS)}",
+    conditions: tuple[str, ...] | None = option(
+        None, parse=parse_conditions, metavar="LIST",
+        help=f"comma-separated, of {', '.join(CONDITIONS + OPTIONAL_CONDITIONS)} (default: "
+        f"{','.join(CONDITIONS)}; instruction_only for a text-only model)",
     )
     images: str | None = option(
         None, metavar="DIR", help="a UMD-layout folder (default: the embedded synthetic set)"
     )
     per_category: int = option(4, metavar="N", help="images picked per category")
+    image_transform: str | None = option(
+        None, parse=parse_image_transform, metavar="NAME",
+        help=f"resize each image before the processor sees it: {CHOICES_TEXT} "
+        "(probing.transforms); default: the model's own (psi0: psi0-he; qwen3-vl-2b: native)",
+    )
     dtype: str = option(
         "auto", choices=DTYPES,
         help="model dtype; auto: float32 on CPU, the checkpoint's own dtype on CUDA",
@@ -154,9 +163,10 @@ class ExtractConfig:
         help="auto: CUDA when torch sees a GPU (cuda:LOCAL_RANK under torchrun), else CPU",
     )
     batch_size: int = option(8, metavar="N", help="inputs per forward pass")
-    pool: str = option(
-        "last", choices=POOLS,
-        help="last: the last prompt token (the paper's); mean: the mean over the prompt's tokens",
+    pool: str | None = option(
+        None, choices=POOLS,
+        help="last: the last prompt token (the paper's); mean: the mean over the prompt's tokens "
+        "(default: last; mean for a text encoder such as minilm)",
     )
     resume: bool = option(
         True, help="continue a compatible partial run in the store folder; --no-resume starts over"
@@ -165,13 +175,18 @@ class ExtractConfig:
     allow_pickle: bool = option(
         False, help="accept a folder holding only pickled (.bin) weights; only for trusted ones"
     )
+    trust_remote_code: bool = option(
+        False, help="run model and processor code shipped in the checkpoint folder (a model "
+        "type transformers does not know); only for trusted ones",
+    )
     threads: int | None = option(
         None, metavar="N",
         help="torch CPU threads (default: one on CPU for hidden size < 512, else torch's)",
     )
 
     def __post_init__(self) -> None:
-        self.conditions = tuple(self.conditions)
+        if self.conditions is not None:
+            self.conditions = tuple(self.conditions)
 
     def validate(self) -> ExtractConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
@@ -179,19 +194,35 @@ class ExtractConfig:
             raise ValueError("no model given")
         if not self.out:
             raise ValueError("no store folder given (out)")
-        if not self.conditions:
+        if self.conditions is not None and not self.conditions:
             raise ValueError("no conditions given")
-        for condition in self.conditions:
+        for condition in self.conditions or ():
             check_condition(condition)
         if self.dtype not in DTYPES:
             raise ValueError(f"unknown dtype {self.dtype!r}; expected one of {', '.join(DTYPES)}")
         check_device(self.device)
-        if self.pool not in POOLS:
+        if self.image_transform is not None:
+            check_image_transform(self.image_transform)
+        if self.pool is not None and self.pool not in POOLS:
             raise ValueError(f"unknown pool {self.pool!r}; expected one of {', '.join(POOLS)}")
         _at_least("per_category", self.per_category, 1)
         _at_least("batch_size", self.batch_size, 1)
         _at_least("threads", self.threads, 1)
         return self
+
+    def for_kind(self, kind: str) -> ExtractConfig:
+        """This config with the model's defaults filled in (:mod:`probing.families`: the
+        conditions and pooling of a model of ``kind``); ``ValueError`` when a text-only model is
+        asked for a condition showing an image."""
+        conditions = self.conditions or default_conditions(kind)
+        bad = [c for c in conditions if condition_has_image(c)]
+        if kind not in VISION_KINDS and bad:
+            raise ValueError(
+                f"model {self.model!r} is text-only ({kind}): it runs instruction_only, not "
+                f"{', '.join(bad)}; pass --conditions instruction_only"
+            )
+        return dataclasses.replace(self, conditions=tuple(conditions),
+                                   pool=self.pool or default_pool(kind))
 
 
 @dataclass
@@ -330,6 +361,11 @@ class ReportConfig:
     """What a report shows; written to its ``run.json``."""
 
     probe: str = option("linear", choices=PROBES, help="the probe of Fig. 5 and Tab. 6")
+    control: str | None = option(
+        None, metavar="MODEL",
+        help="the control model: first in Tab. 6 and the plots, as the paper's Qwen3-VL-2B "
+        "before Psi0 (default: the sweeps' order)",
+    )
     note: str | None = option(None, metavar="TEXT", help="a paragraph shown under the plots")
     title: str = option(
         "Affordance probing report", metavar="TEXT", help="the first heading of REPORT.md"
@@ -355,10 +391,12 @@ class RunConfig:
         control: the control model sharing its backbone (None: the model alone).
         out: the output folder (``stores/<model>/``, ``sweep/``, the report).
         checkpoint, control_checkpoint: local folders to read the models from.
+        text_baseline: a text-only model extracted on ``instruction_only`` with mean pooling
+            (the report's text-only row), or None.
         extract: the extraction settings of both models (``run`` sets each one's ``model``,
-            ``checkpoint`` and ``out``).
+            ``checkpoint`` and ``out``, and gives the control the model's image transform).
         sweep: the sweep settings (default: linear and MLP probes, ``device="auto"``).
-        report: the report settings.
+        report: the report settings (``run`` sets its ``control``).
     """
 
     model: str = option("tiny", required=True, metavar=_MODEL_METAVAR, help="the model probed")
@@ -372,17 +410,25 @@ class RunConfig:
     control_checkpoint: str | None = option(
         None, metavar="PATH", help="read --control from this folder"
     )
+    text_baseline: str | None = option(
+        None, metavar=_MODEL_METAVAR,
+        help="a text-only model (e.g. minilm, a sentence encoder) probed on instruction_only "
+        "with mean pooling: the report's text-only row",
+    )
     extract: ExtractConfig = nested(
         ExtractConfig, prefix="", exclude=("model", "out", "checkpoint")
     )
     sweep: SweepConfig = nested(_run_sweep, prefix="")
-    report: ReportConfig = nested(ReportConfig, prefix="report-")
+    report: ReportConfig = nested(ReportConfig, prefix="report-", exclude=("control",))
 
     def models(self) -> list[tuple[str, str | None]]:
-        """``(model, checkpoint)`` of the model and, if any, the control."""
+        """``(model, checkpoint)`` of the model and, if given, the control and the text
+        baseline."""
         models = [(self.model, self.checkpoint)]
         if self.control is not None:
             models.append((self.control, self.control_checkpoint))
+        if self.text_baseline is not None:
+            models.append((self.text_baseline, None))
         return models
 
     def validate(self) -> RunConfig:
@@ -391,6 +437,9 @@ class RunConfig:
             raise ValueError("no output folder given (out)")
         if self.control is not None and self.control == self.model:
             raise ValueError(f"the control model must differ from the model ({self.model!r})")
+        if self.text_baseline is not None and self.text_baseline in (self.model, self.control):
+            raise ValueError(f"the text baseline must differ from the model and the control "
+                             f"({self.text_baseline!r})")
         dataclasses.replace(self.extract, model=self.model, out=self.out).validate()
         self.sweep.validate()
         self.report.validate()
@@ -399,4 +448,67 @@ class RunConfig:
                 f"the report's probe {self.report.probe!r} is not swept "
                 f"(probes {', '.join(self.sweep.probes)})"
             )
+        return self
+
+
+def check_router_layer(text: str) -> str:
+    """``text`` if it is ``best`` or a ``hidden_states`` index (an integer >= 0), else
+    ``ValueError``."""
+    text = str(text).strip()
+    if text != "best" and not text.isdigit():
+        raise ValueError(f"bad router layer {text!r}; expected best or a hidden_states index "
+                         "(0 = embeddings)")
+    return text
+
+
+@dataclass
+class RouterConfig:
+    """What ``probe router`` fits; written to the router folder's ``run.json``.
+
+    Attributes:
+        layer: a ``hidden_states`` index, or ``best``: the layer of ``sweep`` with the highest
+            mean full-condition accuracy of ``probe`` for the store's model (ties to the lower).
+        probe: ``linear`` or ``mlp``, with the sweep's settings (``linear``, ``mlp``).
+        seed: the phrase split (held-out phrasings) and the MLP's initialisation.
+        sweep: a sweep folder of the store, or a ``probe run`` folder holding one (``best``).
+        device: where the probe is fitted.
+    """
+
+    layer: str = option("best", required=True, parse=_argument_error(check_router_layer),
+                        metavar="N|best",
+                        help="the hidden_states index the router reads, or best: the sweep's "
+                        "layer of highest mean full-condition accuracy (needs --sweep)")
+    probe: str = option("linear", choices=PROBES, help="the router's probe")
+    seed: int = option(42, metavar="SEED",
+                       help="the phrase split it is fitted and scored on (and the MLP's init)")
+    sweep: str | None = option(
+        None, metavar="DIR",
+        help="with --layer best: the store's sweep folder, or a probe run folder holding one",
+    )
+    device: str = option("cpu", parse=parse_device, metavar=_DEVICE_METAVAR,
+                         help="where the probe is fitted")
+    linear: LinearSettings = nested(LinearSettings)
+    mlp: MLPSettings = nested(MLPSettings)
+
+    def __post_init__(self) -> None:
+        self.layer = str(self.layer).strip()
+
+    @property
+    def fixed_layer(self) -> int | None:
+        """The layer asked for, or None for ``best``."""
+        return None if self.layer == "best" else int(self.layer)
+
+    def validate(self) -> RouterConfig:
+        """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_router_layer(self.layer)
+        if self.probe not in PROBES:
+            raise ValueError(f"unknown probe {self.probe!r}; expected one of {', '.join(PROBES)}")
+        if self.layer == "best" and not self.sweep:
+            raise ValueError("layer best reads a sweep: pass --sweep DIR (the store's sweep "
+                             "folder, or a probe run folder)")
+        if self.layer != "best" and self.sweep:
+            raise ValueError(f"--sweep is read only with --layer best (got --layer {self.layer})")
+        check_device(self.device)
+        self.linear.validate()
+        self.mlp.validate()
         return self

@@ -281,7 +281,8 @@ def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: 
                 "model": s.model,
                 "path": str(s.path),
                 "conditions": s.conditions,
-                **{k: s.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers")},
+                **{k: s.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers", "pooling",
+                                                  "image_transform")},
             }
             for s in stores
         ],

@@ -1,10 +1,10 @@
 """Layer-wise plots of a sweep (Fig. 5), drawn on matplotlib's Agg canvas (no display needed).
 
 * :func:`plot_accuracy_by_layer`: Fig. 5 left, probe accuracy against layer for every condition
-  (mean over seeds, +-1 std band), one panel per model, with the uniform and majority chance
-  levels.
+  (mean over seeds, +-1 sample std band), one panel per model, with the uniform and majority
+  chance levels; a text-only model (a sentence encoder) has its own panel, titled "text only".
 * :func:`plot_delta_by_layer`: Fig. 5 right, Delta(l) = full - instruction_only for every model
-  with its paired-bootstrap 95% interval band.
+  that has both conditions, with its paired-bootstrap 95% interval band.
 
 Both take a :class:`~probing.results.SweepResult` (or its ``summary`` / ``delta`` table), draw into
 ``ax`` when given (else a new figure) and return the matplotlib ``Figure``; ``path=`` also writes
@@ -29,6 +29,7 @@ from typing import Any
 import pandas as pd
 
 from affprobe.figures import figure_and_axes, save_figure
+from probing.results import text_only_models
 
 CONDITION_STYLE: dict[str, tuple[str, str]] = {
     "full": ("full (image + instruction)", "#1f77b4"),
@@ -82,6 +83,7 @@ def plot_accuracy_by_layer(
     if rows.empty:
         raise ValueError(f"no {probe!r} probe results to plot")
     models = list(models or dict.fromkeys(rows["model"]))
+    text_only = set(text_only_models(rows))
     fig, axes = _axes(ax, len(models), 5.0)
     for ax, model in zip(axes, models, strict=True):
         mine = rows[rows["model"] == model]
@@ -99,7 +101,7 @@ def plot_accuracy_by_layer(
             level = mine[mine["metric"] == metric]["mean"]
             if not level.empty:
                 ax.axhline(100 * level.mean(), color="gray", ls=style, lw=1, label=text)
-        ax.set_title(f"{model} ({probe} probe)")
+        ax.set_title(f"{model} ({probe} probe{', text only' if model in text_only else ''})")
         ax.set_xlabel("layer (hidden-state index)")
         ax.set_ylabel("test accuracy (%)")
         ax.set_ylim(0, 100)
@@ -121,7 +123,8 @@ def plot_delta_by_layer(
     rows = delta[delta["probe"] == probe]
     if rows.empty:
         raise ValueError(f"no {probe!r} Delta to plot (needs full and instruction_only)")
-    models = list(models or dict.fromkeys(rows["model"]))
+    present = set(rows["model"])  # text-only models have no Delta
+    models = [m for m in (models or dict.fromkeys(rows["model"])) if m in present]
     fig, (ax,) = _axes(ax, 1, 5.5)
     for i, model in enumerate(models):
         part = rows[rows["model"] == model].sort_values("layer")

@@ -1,4 +1,4 @@
-"""Reports of one or more sweeps: Fig. 5 plots, Tab. 6, best layers, linear vs MLP, REPORT.md.
+"""Reports of sweeps: Fig. 5 plots, Tab. 6, the text-only baseline, best layers, linear vs MLP.
 
 ``report(source, out, config)`` takes a :class:`~probing.results.SweepResult` or the folders
 ``probing.layer_sweep`` wrote (checked to share a report: same split, seeds, prompt set and image
@@ -7,12 +7,18 @@ set; no model twice) and writes into ``out``::
     REPORT.md                    opens with the plots, then the tables
     accuracy_by_layer.png        Fig. 5 left (linear probe); ..._mlp.png when the MLP ran
     delta_by_layer.png           Fig. 5 right (linear probe); ..._mlp.png when the MLP ran
-    tables/table6.{md,csv,tex}   last layer: conditions x models, mean +- std, and the Delta row
+    tables/table6.{md,csv,tex}   last layer: conditions x models (the control first), mean +-
+                                 std, and the Delta row
+    tables/text_baseline.{md,csv,tex}  text-only models (a sentence encoder): best and last layer
+                                 of instruction_only, beside the VLAs' (when one was swept)
     tables/best_layers.{md,csv,tex}    argmax of full accuracy and argmax of Delta per model
     tables/linear_vs_mlp.{md,csv,tex}  both probes at the last layer (when the MLP ran)
     run.json                     ``kind: "probe report"``, this report's config, inputs, versions
 
 Markdown and LaTeX tables show percentages; the CSV tables hold the same numbers unformatted.
+Every table states its std convention (the sample std over seeds, ddof 1): a note line under the
+Markdown table, the end of the LaTeX caption. Models appear in the order of
+:func:`model_order`: the control (``ReportConfig.control``) first, text-only models last.
 The sweeps' CSVs are verified as they are read (:func:`~probing.results.load_sweep`) and checked
 to hold every row the sweeps ran (:func:`~probing.results.check_complete`) before the report
 folder is opened (:func:`affprobe.runfolder.output_folder`).
@@ -21,6 +27,8 @@ Example:
     >>> display, numbers = table6(sweep_result)
     >>> list(display.columns), list(numbers["row"])
     (['condition', 'planted (L4)'], ['full', 'instruction_only', 'image_only', 'delta'])
+    >>> std_note(sweep_result)
+    'Mean ± sample std (ddof 1) over 1 seed.'
     >>> path = report(sweep_result, scratch / "report", ReportConfig(note="planted signal"))
     >>> path.name, sorted(p.name for p in (scratch / "report" / "tables").iterdir())[:3]
     ('REPORT.md', ['best_layers.csv', 'best_layers.md', 'best_layers.tex'])
@@ -42,7 +50,7 @@ from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
 from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
-from probing.results import SweepResult, check_complete, load_sweep
+from probing.results import SweepResult, check_complete, load_sweep, text_only_models
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS
 
 DELTA_LABEL = "Delta (full - instruction_only)"
@@ -72,15 +80,38 @@ def _accuracy(summary: pd.DataFrame, model: str, probe: str) -> pd.DataFrame:
     return rows
 
 
-def table6(tables: SweepResult, probe: str = "linear") -> tuple[pd.DataFrame, pd.DataFrame]:
+def model_order(tables: SweepResult, control: str | None = None) -> list[str]:
+    """The models in report order: ``control`` first (as the paper's Qwen3-VL-2B before Psi0),
+    the others as swept, the text-only ones (:func:`~probing.results.text_only_models`) last."""
+    text = text_only_models(tables.summary)
+    models = [m for m in tables.models if m not in text]
+    if control in models:
+        models.remove(control)
+        models.insert(0, control)
+    return models + text
+
+
+def std_note(tables: SweepResult) -> str:
+    """The std convention of every probing table, with the number of seeds."""
+    n = int(tables.summary["n_seeds"].max())
+    return f"Mean ± sample std (ddof 1) over {n} seed{'' if n == 1 else 's'}."
+
+
+def table6(
+    tables: SweepResult, probe: str = "linear", models: Sequence[str] | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Tab. 6: accuracy at each model's last swept layer, conditions x models, and Delta.
 
-    Returns ``(display, numbers)``: display cells like ``76.0 ± 1.4`` (percent), numbers in long
-    form ``model, layer, row, mean, std`` (fractions).
+    ``models``: the columns, in order (default: :func:`model_order` without the text-only
+    models). Returns ``(display, numbers)``: display cells like ``76.0 ± 1.4`` (percent), numbers
+    in long form ``model, layer, row, mean, std`` (fractions).
     """
+    if models is None:
+        text = text_only_models(tables.summary)
+        models = [m for m in model_order(tables) if m not in text]
     display: dict[str, dict[str, str]] = {}
     numbers = []
-    for model in tables.models:
+    for model in models:
         acc = _accuracy(tables.summary, model, probe)
         if acc.empty:
             continue
@@ -109,13 +140,61 @@ def table6(tables: SweepResult, probe: str = "linear") -> tuple[pd.DataFrame, pd
     return frame.loc[order].reset_index(), numbers_frame
 
 
-def best_layers(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Per model and probe: the layer of maximal full accuracy and of maximal Delta.
+def text_baseline(
+    tables: SweepResult, probe: str = "linear", models: Sequence[str] | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """A text-only model's accuracy (a sentence encoder's, for example) beside the VLAs':
+    the best layer (argmax of mean accuracy, ties to the lower layer) and the last layer of
+    ``instruction_only``, text-only models first. None when no text-only model was swept.
+
+    Returns ``(display, numbers)``.
+    """
+    text = text_only_models(tables.summary)
+    if not text:
+        return None
+    order = [m for m in (models or model_order(tables)) if m not in text]
+    numbers = []
+    for model in [*text, *order]:
+        acc = _accuracy(tables.summary, model, probe)
+        part = acc[acc["condition"] == "instruction_only"].sort_values("layer")
+        if part.empty:
+            continue
+        top, last = part.loc[part["mean"].idxmax()], part.iloc[-1]
+        numbers.append({
+            "model": model,
+            "text_only": model in text,
+            "best_layer": int(top["layer"]),
+            "best_mean": float(top["mean"]),
+            "best_std": float(top["std"]),
+            "last_layer": int(last["layer"]),
+            "last_mean": float(last["mean"]),
+            "last_std": float(last["std"]),
+        })
+    numbers_frame = pd.DataFrame(numbers)
+    display = pd.DataFrame(
+        [
+            {
+                "model": r["model"],
+                "input": "text only" if r["text_only"] else "VLA, instruction_only",
+                "best layer": f"L{r['best_layer']}: {_pct(r['best_mean'], r['best_std'])}",
+                "last layer": f"L{r['last_layer']}: {_pct(r['last_mean'], r['last_std'])}",
+            }
+            for r in numbers
+        ]
+    )
+    return display, numbers_frame
+
+
+def best_layers(
+    tables: SweepResult, models: Sequence[str] | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Per model (``models``, default :func:`model_order`) and probe: the layer of maximal full
+    accuracy and of maximal Delta; models without ``full`` are left out.
 
     Ties go to the lowest layer. Returns ``(display, numbers)``.
     """
     numbers = []
-    for model in tables.models:
+    for model in models or model_order(tables):
         for probe in tables.probes:
             acc = _accuracy(tables.summary, model, probe)
             full = acc[acc["condition"] == "full"].sort_values("layer")
@@ -169,12 +248,16 @@ def best_layers(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame]:
     return display, numbers_frame
 
 
-def linear_vs_mlp(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame] | None:
-    """Both probes at the last layer they share, per model and condition; None without MLP."""
+def linear_vs_mlp(
+    tables: SweepResult, models: Sequence[str] | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """Both probes at the last layer they share, per model (``models``, default
+    :func:`model_order`) and condition; None without MLP. A text-only model's row says so."""
     if not {"linear", "mlp"} <= set(tables.probes):
         return None
+    text = text_only_models(tables.summary)
     numbers = []
-    for model in tables.models:
+    for model in models or model_order(tables):
         lin, mlp = (_accuracy(tables.summary, model, p) for p in ("linear", "mlp"))
         shared = sorted(set(lin["layer"]) & set(mlp["layer"]))
         if not shared:
@@ -202,7 +285,8 @@ def linear_vs_mlp(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame] | No
     display = pd.DataFrame(
         [
             {
-                "model": f"{r['model']} (L{r['layer']})",
+                "model": f"{r['model']} (L{r['layer']}"
+                f"{', text only' if r['model'] in text else ''})",
                 "condition": r["condition"],
                 "linear": _pct(r["linear_mean"], r["linear_std"]),
                 "MLP (512)": _pct(r["mlp_mean"], r["mlp_std"]),
@@ -214,9 +298,22 @@ def linear_vs_mlp(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame] | No
     return display, numbers_frame
 
 
+def _table(frame: pd.DataFrame, caption: str, note: str) -> Table:
+    """A table whose LaTeX caption ends with ``note`` (the std convention); in Markdown the
+    caption and the note are lines under the table (:func:`_markdown`)."""
+    return frame_table(frame, f"{caption} {note}", notes=[caption, note])
+
+
+def _markdown(table: Table) -> str:
+    return table.markdown() + "".join(f"\n{note}\n" for note in table.notes)
+
+
 def _write_table(out: Path, name: str, table: Table, numbers: pd.DataFrame) -> None:
-    csv_text = numbers.to_csv(index=False, float_format="%.8g", lineterminator="\n")
-    table.write(out / "tables", name, csv_text=csv_text)
+    folder = out / "tables"
+    write_text(folder / f"{name}.md", _markdown(table))
+    write_text(folder / f"{name}.csv",
+               numbers.to_csv(index=False, float_format="%.8g", lineterminator="\n"))
+    write_text(folder / f"{name}.tex", table.latex())
 
 
 def _chance_text(tables: SweepResult, probe: str) -> str:
@@ -245,10 +342,15 @@ def _setup_lines(tables: SweepResult, out: Path) -> list[str]:
         cfg = run["config"]
         seeds = ", ".join(str(s) for s in cfg.get("seeds", []))
         for store in run.get("stores", []):
-            lines.append(
-                f"- `{store['model']}`: store `{_shown(store['path'], out)}`, conditions "
-                f"{', '.join(store.get('conditions', []))}"
-            )
+            line = (f"- `{store['model']}`: store `{_shown(store['path'], out)}`, conditions "
+                    f"{', '.join(store.get('conditions', []))}")
+            if store.get("pooling"):
+                line += f", pooling `{store['pooling']}`"
+            transform = store.get("image_transform")
+            if transform and set(store.get("conditions", [])) != {"instruction_only"}:
+                ops = "; ".join(transform["ops"]) or "none: the processor's own sizing"
+                line += f", image transform `{transform['name']}` ({ops})"
+            lines.append(line)
         where = "in memory" if folder is None else f"`{_shown(str(folder), out)}`"
         lines.append(
             f"- sweep {where}: split `{cfg.get('split')}`, seeds {seeds}, "
@@ -291,11 +393,47 @@ def report(
 
 def check_report_source(tables: SweepResult, config: ReportConfig) -> None:
     """The sweeps can be reported: complete tables (:func:`~probing.results.check_complete`)
-    holding the probe of Fig. 5 and Tab. 6."""
+    holding the probe of Fig. 5 and Tab. 6 and the control model, if one is named."""
     check_complete(tables)
+    where = ", ".join("in memory" if f is None else str(f) for f in tables.folders)
     if config.probe not in tables.probes:
-        where = ", ".join("in memory" if f is None else str(f) for f in tables.folders)
         raise ValueError(f"no {config.probe!r} probe in {where}: {tables.probes}")
+    if config.control is not None and config.control not in tables.models:
+        raise ValueError(f"the control model {config.control!r} is not in {where} "
+                         f"(models: {', '.join(tables.models)})")
+
+
+def _report_tables(
+    tables: SweepResult, probe: str, models: list[str]
+) -> list[tuple[str, str, Table, pd.DataFrame]]:
+    """``(heading, file name, table, numbers)`` of every table of the report, in order."""
+    note = std_note(tables)
+    chance = _chance_text(tables, probe)
+    text = text_only_models(tables.summary)
+    vla = [m for m in models if m not in text]
+    out = []
+    t6, numbers = table6(tables, probe, vla)
+    caption = f"Last-layer {probe}-probe accuracy (%). {chance}"
+    out.append(("Table 6: last layer", "table6", _table(t6, caption, note), numbers))
+    baseline = text_baseline(tables, probe, models)
+    if baseline is not None:
+        caption = (
+            f"Text-only baseline: a text-only model's (a sentence encoder's) {probe}-probe "
+            "accuracy (%) on the instructions alone, at its best layer (argmax of the mean, "
+            f"ties to the lower layer) and its last, beside the VLAs' instruction_only. {chance}"
+        )
+        out.append(("Text-only baseline", "text_baseline", _table(baseline[0], caption, note),
+                    baseline[1]))
+    best, numbers = best_layers(tables, models)
+    caption = ("Best layers (accuracy %, Delta in points with its 95% interval and paired "
+               "permutation p-value).")
+    out.append(("Best layers", "best_layers", _table(best, caption, note), numbers))
+    versus = linear_vs_mlp(tables, models)
+    if versus is not None:
+        caption = "Linear vs MLP probe at the last layer (%)."
+        out.append(("Linear vs MLP", "linear_vs_mlp", _table(versus[0], caption, note),
+                    versus[1]))
+    return out
 
 
 def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
@@ -305,7 +443,7 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
         if folder.is_dir():
             remove_temporaries(folder)
     probe = config.probe
-    models = tables.models
+    models = model_order(tables, config.control)
     figures = []
     for p in [probe] + [q for q in tables.probes if q != probe]:
         suffix = "" if p == probe else f"_{p}"
@@ -317,19 +455,6 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
             save_figure(plot_delta_by_layer(tables.delta, p, models), out / name)
             figures.append((name, f"Fig. 5 right: Delta by layer ({p})"))
 
-    chance = _chance_text(tables, probe)
-    t6, t6_numbers = table6(tables, probe)
-    caption6 = f"Last-layer {probe}-probe accuracy (%, mean ± std over seeds). {chance}"
-    t6_table = frame_table(t6, caption6)
-    _write_table(out, "table6", t6_table, t6_numbers)
-    best, best_numbers = best_layers(tables)
-    best_table = frame_table(best, "Best layers (accuracy %, Delta points)")
-    _write_table(out, "best_layers", best_table, best_numbers)
-    versus = linear_vs_mlp(tables)
-    if versus is not None:
-        versus_table = frame_table(versus[0], "Linear vs MLP probe at the last layer (%)")
-        _write_table(out, "linear_vs_mlp", versus_table, versus[1])
-
     md = [f"# {config.title}", ""]
     md += [f"![{alt}]({name})" for name, alt in figures[:2]]
     md.append("")
@@ -337,23 +462,14 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
         md += [f"> {config.note}", ""]
     md += [
         "Left: test accuracy of the probe at every layer for each input condition (mean over "
-        "seeds, band ±1 std; grey lines: chance). Right: the visual contribution Delta(l) = "
-        "Acc_full - Acc_instruction_only (Eq. 5), band: paired bootstrap 95% interval over test "
-        "items.",
-        "",
-        "## Table 6: last layer",
-        "",
-        t6_table.markdown(),
-        caption6,
-        "",
-        "## Best layers",
-        "",
-        best_table.markdown(),
-        "Delta in accuracy points with its 95% interval and paired permutation p-value.",
+        "seeds, band ±1 sample std; grey lines: chance). Right: the visual contribution "
+        "Delta(l) = Acc_full - Acc_instruction_only (Eq. 5), band: paired bootstrap 95% "
+        "interval over test items.",
         "",
     ]
-    if versus is not None:
-        md += ["## Linear vs MLP", "", versus_table.markdown()]
+    for heading, name, table, numbers in _report_tables(tables, probe, models):
+        _write_table(out, name, table, numbers)
+        md += [f"## {heading}", "", _markdown(table)]
     if len(figures) > 2:
         md += ["## More plots", ""] + [f"![{alt}]({name})" for name, alt in figures[2:]] + [""]
     md += ["## Setup", "", *_setup_lines(tables, out), ""]

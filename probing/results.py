@@ -89,6 +89,12 @@ class SweepResult:
         return list(dict.fromkeys(self.summary["probe"]))
 
 
+def text_only_models(summary: pd.DataFrame) -> list[str]:
+    """The models swept on ``instruction_only`` alone (a sentence encoder, a text-only LM)."""
+    conditions = summary.groupby("model", sort=False)["condition"].agg(set)
+    return [m for m, c in conditions.items() if c == {"instruction_only"}]
+
+
 def summarise(results: pd.DataFrame, seeds: Sequence[int]) -> pd.DataFrame:
     """``summary.csv`` of ``results.csv``: mean, sample std and every seed's value."""
     keys = ["model", "condition", "layer", "probe", "metric"]

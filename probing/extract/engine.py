@@ -1,12 +1,17 @@
-"""The engine: pooled states of every layer for batches of Qwen3-VL inputs, in one pass each.
+"""The engines: the Qwen3-VL fast path, and :func:`make_engine` choosing a model's engine.
 
+:class:`StateEngine` computes pooled states of every layer for batches of Qwen3-VL inputs, in one
+pass each.
 One forward pass gives all layers (``hidden_states`` convention: 0 = the token embeddings, i =
 output of decoder layer i, L = after the final norm). Forward hooks keep only the pooled slice of
 each layer, and the language-model head never runs. The vision encoder runs once per image
 (:meth:`StateEngine.encode_image`), the KV cache of the image prefix (everything up to the last
 image token) once (:meth:`StateEngine.prefix`), and every text suffix that follows that image is
 batched on it (:meth:`StateEngine.suffixes`); text-only inputs are left-padded batches
-(:meth:`StateEngine.texts`).
+(:meth:`StateEngine.texts`). :class:`PrefixCacheEngine` runs it on units of work; every other
+model runs on :class:`probing.extract.generic.GenericEngine`. Both offer ``name``,
+``prompt_format``, ``lengths(keys)``, ``templates(conditions)``, ``compute(unit, dtype, tick)``
+and ``close()``.
 
 Example:
     >>> import torch
@@ -24,12 +29,18 @@ Example:
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from probing.config import POOLS
+from probing.extract.generic import GenericEngine
+from probing.extract.inputs import Inputs
 from probing.models import LoadedModel
+from probing.samples import InputKey, render_templates
+from probing.transforms import ImageTransform
 
 
 class _LayerTap:
@@ -203,3 +214,75 @@ class StateEngine:
         items = [(s, torch.arange(len(s)).expand(3, -1)) for s in sequences]
         ids, positions, mask = self._pack(items, 0)
         return self._pooled(ids, positions, mask, None)
+
+
+class PrefixCacheEngine:
+    """The Qwen3-VL fast path on units of work: per image, the vision encoder and the prefix's
+    KV cache once, its suffixes batched on them; text-only inputs in left-padded batches."""
+
+    prompt_format = "chat-template"
+
+    def __init__(
+        self,
+        loaded: LoadedModel,
+        pool: str,
+        instructions: Mapping[str, Any],
+        image_transform: str | ImageTransform = "native",
+    ):
+        self.name = loaded.engine
+        self.loaded = loaded
+        self.inputs = Inputs(loaded, instructions, image_transform)
+        self.engine = StateEngine(loaded, pool)
+
+    def close(self) -> None:
+        self.engine.close()
+
+    def lengths(self, keys: Sequence[InputKey]) -> list[int]:
+        """Token counts for batching: a text input's, or an image input's suffix."""
+        text = [k for k in keys if not k.image]
+        image = [k for k in keys if k.image]
+        lengths = dict(zip(text, [len(ids) for ids in self.inputs.text_ids(text)], strict=True))
+        lengths.update(zip(image, self.inputs.suffix_lengths(image), strict=True))
+        return [lengths[k] for k in keys]
+
+    def templates(self, conditions: Sequence[str]) -> dict[str, str]:
+        return render_templates(self.loaded.processor, conditions)
+
+    def compute(self, unit: Any, dtype: str, tick: Callable[[int], None]
+                ) -> tuple[list[InputKey], np.ndarray]:
+        """The states of one unit of work as ``(keys, [n, L+1, d] array)``."""
+        import torch
+
+        keys: list[InputKey] = [k for batch in unit.batches for k in batch]
+        blocks = []
+        engine = self.engine
+        with torch.inference_mode():
+            if unit.image is not None:
+                prepared = self.inputs.image_inputs(unit.image, keys)
+                image = engine.encode_image(prepared.pixel_values, prepared.grid_thw)
+                prefix = engine.prefix(prepared.prefix_ids, prepared.prefix_positions, image)
+                for batch in unit.batches:
+                    blocks.append(engine.suffixes(prefix, [prepared.suffix[k] for k in batch]))
+                    tick(len(batch))
+            else:
+                blocks.append(engine.texts(self.inputs.text_ids(keys)))
+                tick(len(keys))
+            states = torch.cat(blocks).cpu().numpy().astype(dtype, copy=False)
+        return keys, states
+
+
+#: What :func:`make_engine` returns.
+Engine = PrefixCacheEngine | GenericEngine
+
+
+def make_engine(
+    loaded: LoadedModel,
+    pool: str,
+    instructions: Mapping[str, Any],
+    image_transform: str | ImageTransform = "native",
+) -> Engine:
+    """The engine of a loaded model: the prefix-cache fast path for Qwen3-VL, else the generic
+    one (:attr:`probing.models.LoadedModel.engine`)."""
+    if loaded.kind == "qwen3-vl":
+        return PrefixCacheEngine(loaded, pool, instructions, image_transform)
+    return GenericEngine(loaded, pool, instructions, image_transform)

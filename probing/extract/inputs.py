@@ -1,9 +1,10 @@
 """Inputs: images, prompts rendered and tokenized the way the processor does, 3-D positions.
 
-Every input showing an image is split into the image prefix (every token up to the last image
-token, shared by all inputs of that image) and a text suffix, each with its M-RoPE positions
-sliced from the full sequence's. The token ids and pixels are checked once per run against the
-processor's own.
+Every image goes through the run's image transform first (``native`` by default:
+:func:`probing.transforms.apply_image_transform`). Every input showing an image is split into the
+image prefix (every token up to the last image token, shared by all inputs of that image) and
+a text suffix, each with its M-RoPE positions sliced from the full sequence's. The token ids and
+pixels are checked once per run against the processor's own.
 
 Example:
     >>> from probing.samples import InputKey
@@ -30,6 +31,7 @@ from typing import Any
 
 from probing.models import LoadedModel
 from probing.samples import InputKey, render_prompt
+from probing.transforms import ImageTransform, apply_image_transform, parse_image_transform
 
 
 def load_image(path: str | os.PathLike[str]) -> Any:
@@ -59,9 +61,19 @@ class ImageInputs:
 
 
 class Inputs:
-    """Renders prompts and tokenizes them the way the processor does."""
+    """Renders prompts and tokenizes them the way the processor does; images go through
+    ``image_transform`` (a name, ``HxW`` or an :class:`~probing.transforms.ImageTransform`)
+    first."""
 
-    def __init__(self, loaded: LoadedModel, instructions: Mapping[str, Any]):
+    def __init__(
+        self,
+        loaded: LoadedModel,
+        instructions: Mapping[str, Any],
+        image_transform: str | ImageTransform = "native",
+    ):
+        if isinstance(image_transform, str):
+            image_transform = parse_image_transform(image_transform)
+        self.image_transform = image_transform
         self.processor = loaded.processor
         self.tokenizer = loaded.processor.tokenizer
         self.inner = loaded.model.model
@@ -97,7 +109,7 @@ class Inputs:
         """Process one image and split each of its inputs into the shared prefix and a suffix."""
         import torch
 
-        image = load_image(path)
+        image = apply_image_transform(load_image(path), self.image_transform)
         pixels = self.processor.image_processor(images=[image], return_tensors="pt")
         grid = pixels["image_grid_thw"]
         count = int(grid[0].prod()) // self.merge**2

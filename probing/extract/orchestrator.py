@@ -27,16 +27,14 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from affprobe.device import default_threads, torch_threads
 from affprobe.distributed import DistContext, init_distributed
 from affprobe.errors import AffprobeError
 from affprobe.io import read_json, write_json
 from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from probing.config import ExtractConfig
-from probing.extract.engine import StateEngine
-from probing.extract.inputs import Inputs, check_images
+from probing.extract.engine import Engine, make_engine
+from probing.extract.inputs import check_images
 from probing.extract.plan import (
     PARTIAL_DIR,
     Unit,
@@ -53,17 +51,16 @@ from probing.models import (
     LoadedModel,
     ResolvedModel,
     check_checkpoint,
+    checkpoint_kind,
     load_model,
     resolve_model,
 )
 from probing.samples import (
-    InputKey,
     SampleProtocol,
     build_protocol,
     index_frame,
     ordered_conditions,
     pick_image_set,
-    render_templates,
 )
 from probing.store import (
     FILES_KEY,
@@ -76,6 +73,7 @@ from probing.store import (
     write_index,
     write_states,
 )
+from probing.transforms import ImageTransform, resolve_image_transform
 
 
 def extract_store(
@@ -88,7 +86,10 @@ def extract_store(
 ) -> Store:
     """Extract the states of every layer for every sample under ``config.conditions``.
 
-    The model's files, the settings and the images are checked first; then the store folder is
+    A model's defaults fill the settings left unset (``conditions``, ``pool``:
+    :meth:`~probing.config.ExtractConfig.for_kind`); the Qwen3-VL fast path or the generic
+    engine runs it (:func:`~probing.extract.engine.make_engine`). The model's files, the
+    settings and the images are checked first; then the store folder is
     opened (:func:`affprobe.runfolder.output_folder`: it must be new, empty or a ``probe
     extract`` folder, and writable) and locked for the whole run, by rank 0 under ``torchrun``,
     and its ``run.json`` marks it as a store from the start; only then does the model load.
@@ -108,7 +109,9 @@ def extract_store(
     out = Path(config.out).expanduser().resolve()
     if resolved is None:  # fail fast, before anything is written or rendered
         resolved = resolve_model(config.model, config.checkpoint, config.allow_download)
-    check_checkpoint(resolved.path, config.allow_pickle)
+    check_checkpoint(resolved.path, config.allow_pickle, config.trust_remote_code)
+    config = config.for_kind(checkpoint_kind(resolved.path, config.trust_remote_code))
+    transform = resolve_image_transform(config.image_transform, resolved.spec)
     picked = pick_image_set(config.images if images is None else images, config.per_category)
     protocol = build_protocol(instructions, picked, config.conditions)
     check_images(protocol.image_paths)
@@ -119,6 +122,7 @@ def extract_store(
         out=str(out),
         conditions=tuple(ordered_conditions(config.conditions)),
         images=None if images is not None else config.images,
+        image_transform=transform.name,
     )
     try:
         with contextlib.ExitStack() as folder:
@@ -129,7 +133,7 @@ def extract_store(
                     mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
 
             _on_main(ctx, open_folder, f"opening {out}")
-            return _extract(config, record, out, ctx, protocol, resolved, progress)
+            return _extract(config, record, out, ctx, protocol, resolved, transform, progress)
     finally:
         ctx.close()
 
@@ -155,6 +159,7 @@ def _extract(
     ctx: DistContext,
     protocol: SampleProtocol,
     resolved: ResolvedModel,
+    transform: ImageTransform,
     progress: bool,
 ) -> Store:
     loaded = load_model(
@@ -164,12 +169,31 @@ def _extract(
         allow_download=config.allow_download,
         allow_pickle=config.allow_pickle,
         local_rank=ctx.local_rank,
+        trust_remote_code=config.trust_remote_code,
     )
-    manifest = store_manifest(loaded, protocol, config.pool)
+    engine = make_engine(loaded, config.pool, protocol.by_id, transform)
+    try:
+        return _extract_with(config, record, out, ctx, protocol, loaded, engine, transform,
+                             progress)
+    finally:
+        engine.close()
+
+
+def _extract_with(
+    config: ExtractConfig,
+    record: ExtractConfig,
+    out: Path,
+    ctx: DistContext,
+    protocol: SampleProtocol,
+    loaded: LoadedModel,
+    engine: Engine,
+    transform: ImageTransform,
+    progress: bool,
+) -> Store:
+    manifest = store_manifest(loaded, protocol, config.pool, transform, engine=engine)
     existing = check_existing(out, manifest)
     todo = [c for c in protocol.conditions if c not in existing or not config.resume]
-    inputs = Inputs(loaded, protocol.by_id)
-    units = plan_inputs(inputs, protocol.inputs(todo), config.batch_size) if todo else []
+    units = plan_inputs(engine, protocol.inputs(todo), config.batch_size) if todo else []
     partial = out / PARTIAL_DIR
     ctx.barrier()  # every rank has read the folder's records
 
@@ -189,7 +213,7 @@ def _extract(
         threads = default_threads(loaded.device, loaded.hidden_size)
     with torch_threads(threads):
         show = progress and ctx.is_main
-        ok = _run_units(loaded, config.pool, inputs, mine, partial, manifest["dtype"], show)
+        ok = _run_units(loaded.name, engine, mine, partial, manifest["dtype"], show)
     if not ctx.all_ok(ok):
         raise RuntimeError("extraction failed on another rank; see its error")
 
@@ -201,7 +225,7 @@ def _extract(
         files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(protocol.samples))
         mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
         manifest["conditions"] = ordered_conditions([*existing, *todo])
-        manifest["templates"] = render_templates(loaded.processor, manifest["conditions"])
+        manifest["templates"] = engine.templates(manifest["conditions"])
         manifest[FILES_KEY] = {name: files[name] for name in sorted(files)}
         manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
         write_json(out / MANIFEST_FILE, manifest)  # the store is complete from here on
@@ -226,32 +250,9 @@ def _cuda_available() -> bool:
     return torch.cuda.is_available()
 
 
-def _compute_unit(
-    engine: StateEngine, inputs: Inputs, unit: Unit, dtype: str, tick: Callable[[int], None]
-) -> tuple[list[InputKey], np.ndarray]:
-    import torch
-
-    keys: list[InputKey] = [k for batch in unit.batches for k in batch]
-    blocks = []
-    with torch.inference_mode():
-        if unit.image is not None:
-            prepared = inputs.image_inputs(unit.image, keys)
-            image = engine.encode_image(prepared.pixel_values, prepared.grid_thw)
-            prefix = engine.prefix(prepared.prefix_ids, prepared.prefix_positions, image)
-            for batch in unit.batches:
-                blocks.append(engine.suffixes(prefix, [prepared.suffix[k] for k in batch]))
-                tick(len(batch))
-        else:
-            blocks.append(engine.texts(inputs.text_ids(keys)))
-            tick(len(keys))
-        states = torch.cat(blocks).cpu().numpy().astype(dtype, copy=False)
-    return keys, states
-
-
 def _run_units(
-    loaded: LoadedModel,
-    pool: str,
-    inputs: Inputs,
+    name: str,
+    engine: Engine,
     units: Sequence[Unit],
     partial: Path,
     dtype: str,
@@ -264,14 +265,13 @@ def _run_units(
     bar = tqdm(
         total=sum(u.size for u in units),
         initial=sum(u.size for u in units if u not in todo),
-        desc=f"extract {loaded.name}",
+        desc=f"extract {name}",
         unit="input",
         disable=not progress,
     )
-    engine = StateEngine(loaded, pool)
     try:
         for unit in todo:
-            keys, states = _compute_unit(engine, inputs, unit, dtype, bar.update)
+            keys, states = engine.compute(unit, dtype, bar.update)
             metadata = {"keys": json.dumps([list(k) for k in keys])}
             write_states(chunk_path(partial, unit), [states], states.shape, dtype, metadata)
     except Exception:
@@ -282,6 +282,5 @@ def _run_units(
         traceback.print_exc()
         return False
     finally:
-        engine.close()
         bar.close()
     return True

@@ -34,7 +34,6 @@ import numpy as np
 
 from affprobe.io import library_versions, read_json, sha256_json, write_json
 from affprobe.runfolder import remove_temporaries
-from probing.extract.inputs import Inputs
 from probing.models import LoadedModel
 from probing.samples import (
     InputKey,
@@ -42,13 +41,17 @@ from probing.samples import (
     SampleProtocol,
     input_key,
     mismatch_map,
-    render_templates,
 )
 from probing.store import MANIFEST_FILE, memmap_states, read_metadata, write_states
+from probing.transforms import PRESETS, ImageTransform
 
 LAYER_CONVENTION = (
     "hidden_states: 0 = token embeddings (image features scattered in), "
     "i = output of decoder layer i (1-based), L = final norm of the last layer's output"
+)
+ENCODER_LAYER_CONVENTION = (
+    "hidden_states: 0 = token embeddings, i = output of encoder layer i (1-based), L = the last "
+    "layer's output"
 )
 MISMATCH_RULE = (
     "each category is shown the image in the same slot of the category it maps to: the "
@@ -67,6 +70,7 @@ COMPATIBILITY_KEYS: tuple[str, ...] = (
     "num_layers",
     "hidden_size",
     "layer_convention",
+    "image_transform",
 )
 
 
@@ -107,14 +111,10 @@ def plan_units(
     return units
 
 
-def plan_inputs(inputs: Inputs, keys: Sequence[InputKey], batch_size: int) -> list[Unit]:
-    """The units computing every input of ``keys`` once, batched by token length."""
-    text_keys = [k for k in keys if not k.image]
-    image_keys = [k for k in keys if k.image]
-    text_lengths = [len(ids) for ids in inputs.text_ids(text_keys)]
-    lengths = dict(zip(text_keys, text_lengths, strict=True))
-    lengths.update(zip(image_keys, inputs.suffix_lengths(image_keys), strict=True))
-    return plan_units(keys, lengths, batch_size)
+def plan_inputs(engine: Any, keys: Sequence[InputKey], batch_size: int) -> list[Unit]:
+    """The units computing every input of ``keys`` once, batched by the token lengths the
+    engine (:func:`probing.extract.engine.make_engine`) gives them."""
+    return plan_units(keys, dict(zip(keys, engine.lengths(keys), strict=True)), batch_size)
 
 
 def store_dtype(model_dtype: Any) -> str:
@@ -124,8 +124,17 @@ def store_dtype(model_dtype: Any) -> str:
     return "float16" if model_dtype == torch.float16 else "float32"
 
 
-def store_manifest(loaded: LoadedModel, protocol: SampleProtocol, pool: str) -> dict[str, Any]:
-    """The store's manifest (``files`` and ``created`` are filled when the store is complete)."""
+def store_manifest(
+    loaded: LoadedModel,
+    protocol: SampleProtocol,
+    pool: str,
+    image_transform: ImageTransform = PRESETS["native"],
+    *,
+    engine: Any,
+) -> dict[str, Any]:
+    """The store's manifest (``files`` and ``created`` are filled when the store is complete);
+    ``engine`` (:func:`probing.extract.engine.make_engine`) gives the path taken, the prompt
+    format and the templates."""
     from affprobe.umd import image_set_hash
     from prompts import prompt_set_hash
 
@@ -141,18 +150,22 @@ def store_manifest(loaded: LoadedModel, protocol: SampleProtocol, pool: str) -> 
         "image_set_hash": image_set_hash(protocol.image_paths),
         "conditions": list(protocol.conditions),
         "pooling": pool,
-        "layer_convention": LAYER_CONVENTION,
+        "layer_convention": ENCODER_LAYER_CONVENTION if loaded.kind == "encoder"
+        else LAYER_CONVENTION,
         "num_layers": loaded.num_layers,
         "hidden_size": loaded.hidden_size,
         "dtype": store_dtype(loaded.dtype),
         "model_dtype": str(loaded.dtype).removeprefix("torch."),
         "num_samples": len(protocol.samples),
         "instruction_transform": "lower-cased",
+        "image_transform": image_transform.record(),
         "mismatch": {
             "rule": MISMATCH_RULE,
             "categories": mismatch_map(categories) if len(categories) > 1 else {},
         },
-        "templates": render_templates(loaded.processor, protocol.conditions),
+        "engine": engine.name,
+        "prompt_format": engine.prompt_format,
+        "templates": engine.templates(protocol.conditions),
         "files": {},
         "created": "",
     }

@@ -19,6 +19,8 @@ from pathlib import Path
 from record import record
 
 ROOT = Path(__file__).resolve().parents[2]
+#: The arguments `make test` adds (two xdist workers, one test file per worker).
+MAKE_TEST = ["-n", "2", "--dist", "loadfile"]
 
 
 def run_tier(args: list[str]) -> tuple[float, str]:
@@ -45,8 +47,9 @@ def main() -> None:
     rows.append(f"| fast tier: `python -m pytest -q -m \"not slow\"` | {fast:.0f} s | "
                 f"{fast_summary} |")
     if not args.skip_full:
-        full, full_summary = run_tier([])
-        rows.append(f"| whole suite: `make test` (`python -m pytest -q`) | {full:.0f} s | "
+        full, full_summary = run_tier(MAKE_TEST)
+        rows.append(f"| whole suite: `make test` (`python -m pytest -q {' '.join(MAKE_TEST)}`) | "
+                    f"{full:.0f} s | "
                     f"{full_summary} |")
     body = "\n".join(["| tier | wall time | pytest's summary |", "|---|---:|---|", *rows])
     record("tests", "Test suite", body)

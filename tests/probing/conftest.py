@@ -1,4 +1,5 @@
-"""Fixtures of the probing tier: the tiny model's private cache, a small image set, planted stores.
+"""Fixtures of the probing tier: the tiny model's private cache, a small image set, planted stores,
+and tiny random checkpoints of other Hugging Face families (``family_model``).
 
 The session's tiny-model cache (``tiny_cache``) and the builders of synthetic data come from
 ``tests/doctest_fixtures_probing.py``, shared with the docstring examples, so the tiny model is
@@ -34,6 +35,36 @@ def tiny_env(tiny_cache, monkeypatch):
     """``cache_dir()`` points at the session's cache; returns the tiny model's folder."""
     monkeypatch.setenv("AFFPROBE_CACHE", str(tiny_cache))
     return tiny_cache / "models" / "tiny"
+
+
+@pytest.fixture(scope="session")
+def family_model(tmp_path_factory):
+    """``family_model(name)``: the folder of a tiny random checkpoint of a Hugging Face family
+    (``probing.tiny_families.FAMILIES``), with its processor, built once per session into a
+    private folder."""
+    from probing.tiny_families import build_family_model
+
+    root = tmp_path_factory.mktemp("families")
+    built = {}
+
+    def get(family: str):
+        if family not in built:
+            built[family] = build_family_model(family, root / family)
+        return built[family]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def family_set(tmp_path_factory):
+    """``(instructions, images)``: 2 instructions of different lengths for each of bowl and knife,
+    one image each, of two sizes (two image-token counts where the processor resizes)."""
+    categories = ("bowl", "knife")
+    images = random_images(tmp_path_factory.mktemp("family-images"), categories=categories,
+                           sizes=SIZES[:1])
+    images["knife"] = random_images(tmp_path_factory.mktemp("family-images-2"),
+                                    categories=("knife",), sizes=SIZES[1:], seed=1)["knife"]
+    return spread_instructions(categories, per_category=2), images
 
 
 @pytest.fixture(scope="session")

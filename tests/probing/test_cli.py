@@ -89,6 +89,8 @@ def test_the_bf16_warmup_flag_is_three_way():
         (SweepConfig(mlp=MLPSettings(hidden=0)), "mlp hidden must be >= 1"),
         (ReportConfig(probe="svm"), "unknown probe 'svm'"),
         (RunConfig(out="o", control="tiny"), "control model must differ"),
+        (RunConfig(out="o", control="c", text_baseline="c"), "text baseline must differ"),
+        (ExtractConfig(out="o", image_transform="0x320"), "height and width must be at least 1"),
         (RunConfig(out="o", extract=ExtractConfig(pool="max")), "unknown pool"),
         (RunConfig(out="o", sweep=SweepConfig(probes=("mlp",))), "report's probe 'linear'"),
     ],
@@ -106,6 +108,7 @@ def test_configs_are_validated_completely(config, match):
         (["--probes", "linear,mlp", "--mlp-layers", "0,5"], "layer 5 is out of range"),
         (["--seeds", "41,41"], "seeds must be distinct"),
         (["--pool", "max"], "invalid choice: 'max'"),
+        (["--image-transform", "240-320"], "unknown image transform '240-320'; expected native"),
     ],
 )
 def test_probe_run_fails_in_one_line_before_any_extraction(tmp_path, tiny_env, capsys, flags,

@@ -125,8 +125,8 @@ def test_unsupported_or_incomplete_folders_are_refused(tmp_path, tiny_dir):
     other = tmp_path / "other"
     shutil.copytree(tiny_dir, other)
     config = json.loads((other / "config.json").read_text())
-    (other / "config.json").write_text(json.dumps({**config, "model_type": "qwen2_vl"}))
-    with pytest.raises(ValueError, match="model_type 'qwen2_vl' is not supported"):
+    (other / "config.json").write_text(json.dumps({**config, "model_type": "wav2vec2"}))
+    with pytest.raises(ValueError, match="model_type 'wav2vec2' is not supported"):
         load_model(other, device="cpu")
     with pytest.raises(ValueError, match="unknown dtype 'fp8'"):
         load_model(tiny_dir, dtype="fp8")

@@ -77,13 +77,82 @@ def test_table6_is_the_last_layer_of_each_model(sweeps):
         assert cell in line
     d = delta_of(root)
     d = d[(d.probe == "linear") & (d.layer == 4)].set_index("model")["mean"]
-    delta_line = md.splitlines()[-1]
+    delta_line = [line for line in md.splitlines() if line.startswith("| ")][-1]
     assert delta_line.startswith("| Delta")
     assert f"{100 * d['A']:+.1f}" in delta_line and f"{100 * d['B']:+.1f}" in delta_line
     numbers = pd.read_csv(root / "out" / "tables" / "table6.csv")
     assert set(numbers["row"]) == {"full", "instruction_only", "image_only", "delta"}
     tex = (root / "out" / "tables" / "table6.tex").read_text()
     assert r"\begin{tabular}" in tex and r"instruction\_only" in tex and r"$\pm$" in tex
+
+
+@pytest.mark.slow
+def test_the_control_comes_first_and_every_table_states_its_std(sweeps, tmp_path):
+    root, _, results = sweeps
+    s = summary_of(root)
+    acc = s[(s.probe == "linear") & (s.metric == "accuracy") & (s.layer == 4)]
+    full = acc[acc.condition == "full"].set_index("model")
+    # The std the tables show is the sample std over the seeds (ddof 1), not the population's.
+    seeds = full[["seed_41", "seed_42"]].to_numpy()
+    np.testing.assert_allclose(full["std"], seeds.std(axis=1, ddof=1), rtol=1e-6)
+    report(results, tmp_path / "ordered", ReportConfig(control="B"))
+    tables = tmp_path / "ordered" / "tables"
+    md = (tables / "table6.md").read_text().splitlines()
+    assert md[0] == "| condition | B (L4) | A (L4) |"  # as the paper's Qwen3-VL-2B, Psi0
+    row = next(line for line in md if line.startswith("| full |"))
+    cells = [f"{100 * full.loc[m, 'mean']:.1f} ± {100 * full.loc[m, 'std']:.1f}" for m in "BA"]
+    assert row == f"| full | {cells[0]} | {cells[1]} |"
+    assert (tables / "best_layers.md").read_text().index("| B |") < \
+        (tables / "best_layers.md").read_text().index("| A |")
+    note = "Mean ± sample std (ddof 1) over 2 seeds."
+    for name in ("table6", "best_layers", "linear_vs_mlp"):
+        assert (tables / f"{name}.md").read_text().splitlines()[-1] == note
+        caption = next(line for line in (tables / f"{name}.tex").read_text().splitlines()
+                       if line.startswith(r"\caption{"))
+        assert caption.endswith(r"Mean $\pm$ sample std (ddof 1) over 2 seeds.}")
+    text = (tmp_path / "ordered" / "REPORT.md").read_text()
+    assert text.count(note) == 3
+    with pytest.raises(ValueError, match="control model 'C' is not in"):
+        report(results, tmp_path / "bad", ReportConfig(control="C"))
+
+
+@pytest.mark.slow
+def test_a_text_only_model_gets_its_own_row_panel_and_no_delta(sweeps, tmp_path, planted):
+    """A store of only instruction_only (a sentence encoder's) beside a VLA's."""
+    from probing.store import save_store
+
+    root, _, _ = sweeps
+    index = planted.index()
+    states = {"instruction_only": planted.states(index, {5: planted.IDENTITY}, 9, n_states=7)}
+    manifest = dict(model="encoder", prompt_set_hash="p1", image_set_hash="i1", num_layers=7)
+    text = save_store(tmp_path / "encoder", manifest, index, states)
+    config = SweepConfig(seeds=(41, 42), bootstrap=50, permutations=50)
+    result = sweep([root / "store_a", text], tmp_path / "sweep", config, progress=False)
+    report(result, tmp_path / "out")
+    tables = tmp_path / "out" / "tables"
+    assert "encoder" not in (tables / "table6.md").read_text()
+    baseline = pd.read_csv(tables / "text_baseline.csv").set_index("model")
+    assert list(baseline.index) == ["encoder", "A"] and list(baseline["text_only"]) == [True, False]
+    s = result.summary
+    for model, last in (("encoder", 6), ("A", 4)):
+        mine = s[(s.model == model) & (s.condition == "instruction_only")
+                 & (s.metric == "accuracy")].sort_values("layer")
+        top = mine.loc[mine["mean"].idxmax()]
+        assert baseline.loc[model, "best_layer"] == top["layer"]
+        assert baseline.loc[model, "best_mean"] == pytest.approx(top["mean"])
+        assert baseline.loc[model, "last_layer"] == last
+    assert baseline.loc["encoder", "best_layer"] == 5  # where the label is planted
+    md = (tables / "text_baseline.md").read_text()
+    assert "| encoder | text only | L5: 100.0 ± 0.0 |" in md
+    assert md.splitlines()[-1] == "Mean ± sample std (ddof 1) over 2 seeds."
+    report_md = (tmp_path / "out" / "REPORT.md").read_text()
+    assert report_md.index("## Table 6") < report_md.index("## Text-only baseline") \
+        < report_md.index("## Best layers")
+    fig = plot_accuracy_by_layer(result)
+    assert [ax.get_title() for ax in fig.axes] == ["A (linear probe)",
+                                                   "encoder (linear probe, text only)"]
+    fig = plot_delta_by_layer(result)
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["A"]
 
 
 @pytest.mark.slow

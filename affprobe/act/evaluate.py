@@ -1,0 +1,271 @@
+"""``affprobe act-eval``: the router and the decoder end to end, on scenes of known geometry.
+
+Every held-out instruction of the router's phrase split (:func:`prompts.splits.held_out_phrasings`
+with the router's seed: 3 of each pair's 10 phrasings, never seen in fitting) is paired with
+``frames`` synthetic frames of its object (:mod:`affprobe.synth`, whose part masks and normals
+are exact). For each pair the VLA + router routes to a class, the decoder's maps collapse into
+that class's grasp packet, and three figures are scored:
+
+* **routing accuracy**: the routed class is the instruction's affordance;
+* **on-part rate**: the packet exists and its contact pixel ``u_c`` lies on a part of the
+  instruction's affordance (the ground-truth label at ``u_c``); a missing packet is a miss;
+* **normal error**: the angle between the packet's normal and the exact normal at ``u_c``
+  (degrees; over the packets with a normal where the exact normal is defined).
+
+Each is also scored with an **oracle router** (the instruction's true affordance), which
+isolates the decoder's share of the error. The decoder runs once per frame. A ``decode``
+function may stand in for the decoder (``decode(dataset, frame) -> (probabilities [7, H, W],
+normals [H, W, 3])``), e.g. the exact maps, which check the scoring: oracle-routed, they score
+100 %, 100 % and 0 degrees.
+
+Outputs (a folder of kind ``affprobe act-eval``): ``items.csv`` (one row per pair),
+``summary.json``, ``act_eval.{md,csv,tex}`` (overall), ``act_eval_classes.{md,csv,tex}`` (per
+affordance), ``act_eval.png`` and ``REPORT.md``.
+
+Example (exact maps: the on-part point and the normal come straight from the ground truth):
+    >>> import numpy as np
+    >>> label = np.zeros((4, 4), np.uint8); label[1:3, 1:3] = 4
+    >>> normals = np.zeros((4, 4, 3), np.float32); normals[..., 2] = -1
+    >>> score_packet(exact_maps(label), normals, "contain", label, normals, 4, tau=0.5)
+    (True, 0.0)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from affprobe.act.config import ACT_EVAL, ActEvalConfig
+from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES, NUM_AFFORDANCES
+
+NOTE_ORACLE = ("oracle router: the instruction's true affordance replaces the router's choice, "
+               "so its row measures the decoder alone")
+
+
+@dataclass(frozen=True)
+class EvalItem:
+    """One held-out instruction shown with one frame of its object."""
+
+    frame: Any  # affprobe.umd.Frame
+    instruction: Any  # prompts.Instruction
+
+
+def eval_items(data: str | os.PathLike[str], seed: int, split: str = "test",
+               frames: int = 1) -> tuple[Any, list[EvalItem]]:
+    """The dataset and its pairs: each held-out instruction (phrase split of ``seed``) with the
+    first ``frames`` frames of its object in ``split`` (``all``: every instance)."""
+    from affprobe.umd import UMDDataset
+    from prompts import load_instructions
+    from prompts.splits import held_out_phrasings
+
+    if frames < 1:
+        raise ValueError(f"frames: expected at least 1, got {frames}")
+    dataset = UMDDataset(data)
+    held = held_out_phrasings(seed)
+    items = []
+    for instruction in load_instructions():
+        if instruction.phrasing not in held[(instruction.object, instruction.affordance)]:
+            continue
+        shown = dataset.frames(None if split == "all" else split, [instruction.object])
+        items += [EvalItem(frame, instruction) for frame in shown[:frames]]
+    if not items:
+        raise ValueError(f"{data}: no {split} frames of any object of the prompt set; pass a "
+                         "synthetic set (affprobe.synth) with those objects")
+    missing = [f for f in {i.frame for i in items} if f.normals_path is None]
+    if missing:
+        raise ValueError(f"{data}: frame {missing[0].rgb_path} has no exact normals; act-eval "
+                         "needs a synthetic set (affprobe.synth)")
+    return dataset, items
+
+
+def exact_maps(label: np.ndarray) -> np.ndarray:
+    """The ``[7, H, W]`` maps of a perfect decoder: 1 on each class's ground-truth pixels."""
+    label = np.asarray(label)
+    return np.stack([(label == c).astype(np.float32) for c in range(1, NUM_AFFORDANCES + 1)])
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between two vectors in degrees (``atan2``: exact for equal directions)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
+
+
+def score_packet(probabilities: np.ndarray, normals: np.ndarray | None, task: str,
+                 label: np.ndarray, true_normals: np.ndarray, required: int,
+                 tau: float) -> tuple[bool, float | None]:
+    """``(on_part, normal_error_deg)`` of ``task``'s packet against the ground truth:
+    whether ``u_c`` lies on a part labelled ``required``, and the angle to the exact normal at
+    ``u_c`` (None without a packet, a normal, or an exact normal there)."""
+    from segmentation.grasp import grasp_packet
+
+    packet = grasp_packet(probabilities, task, normals=normals, tau=tau)
+    if not packet.found:
+        return False, None
+    u, v = packet.pixel
+    on_part = bool(label[v, u] == required)
+    exact = true_normals[v, u]
+    if packet.normal is None or np.linalg.norm(exact) < 1e-6:
+        return on_part, None
+    return on_part, angle_deg(packet.normal, exact)
+
+
+def evaluate(actor: Any, data: str | os.PathLike[str], *, seed: int | None = None,
+             split: str = "test", frames: int = 1,
+             decode: Callable[[Any, Any], tuple[np.ndarray, np.ndarray | None]] | None = None,
+             ) -> pd.DataFrame:
+    """One row per (held-out instruction, frame): the router's and the oracle's scores."""
+    seed = actor.router.seed if seed is None else seed
+    dataset, items = eval_items(data, seed, split, frames)
+    probs = np.concatenate([
+        actor.route([(str(i.frame.rgb_path), i.instruction.text)
+                     for i in items[k : k + actor.batch_size]])[0]
+        for k in range(0, len(items), actor.batch_size)])
+    maps: dict[Any, tuple[np.ndarray, np.ndarray | None]] = {}
+    rows = []
+    for item, row in zip(items, probs, strict=True):
+        frame = item.frame
+        if frame not in maps:
+            if decode is not None:
+                maps[frame] = decode(dataset, frame)
+            else:
+                prediction = actor.predict(dataset.read_rgb(frame))
+                maps[frame] = (prediction.probabilities, prediction.normals)
+        probabilities, normals = maps[frame]
+        label, true_normals = dataset.read_label(frame), dataset.read_normals(frame)
+        truth = item.instruction.affordance
+        routed = actor.router.classes[int(np.argmax(row))]
+        scores = {}
+        for who, task in (("router", routed), ("oracle", truth)):
+            scores[who] = score_packet(probabilities, normals, task, label, true_normals,
+                                       AFFORDANCE_IDS[truth], actor.tau)
+        rows.append({
+            "instruction_id": item.instruction.id, "instruction": item.instruction.text,
+            "object": item.instruction.object, "frame": f"{frame.instance}_{frame.frame}",
+            "affordance": truth, "routed": routed,
+            "p_true": float(row[list(actor.router.classes).index(truth)])
+            if truth in actor.router.classes else 0.0,
+            "routed_correct": routed == truth,
+            "on_part": scores["router"][0], "normal_error_deg": scores["router"][1],
+            "oracle_on_part": scores["oracle"][0],
+            "oracle_normal_error_deg": scores["oracle"][1],
+        })
+    return pd.DataFrame(rows)
+
+
+def summarise(items: pd.DataFrame) -> dict[str, dict[str, Any]]:
+    """The three figures for the router and the oracle router (rates in %, angles in degrees)."""
+    out = {}
+    for who, prefix in (("router", ""), ("oracle", "oracle_")):
+        errors = items[f"{prefix}normal_error_deg"].dropna().astype(float)
+        routed = items["routed_correct"] if who == "router" else pd.Series(True, items.index)
+        out[who] = {
+            "queries": len(items),
+            "routing_accuracy": 100.0 * float(routed.mean()),
+            "on_part_rate": 100.0 * float(items[f"{prefix}on_part"].mean()),
+            "normal_error_mean": float(errors.mean()) if len(errors) else None,
+            "normal_error_median": float(errors.median()) if len(errors) else None,
+            "normals_scored": len(errors),
+        }
+    return out
+
+
+def _deg(value: float | None) -> str:
+    return "–" if value is None or not np.isfinite(value) else f"{value:.1f}"
+
+
+def summary_table(summary: dict[str, dict[str, Any]]) -> Any:
+    from affprobe.tables import Table
+
+    rows = [[label, f"{s['routing_accuracy']:.1f}", f"{s['on_part_rate']:.1f}",
+             _deg(s["normal_error_mean"]), _deg(s["normal_error_median"]),
+             str(s["queries"]), str(s["normals_scored"])]
+            for label, s in (("router", summary["router"]),
+                             ("oracle router", summary["oracle"]))]
+    return Table(["Routing", "Routing acc. (%)", "On part (%)", "Normal err. mean (°)",
+                  "Normal err. median (°)", "Queries", "Normals scored"], rows,
+                 caption="End-to-end: held-out instructions on synthetic scenes",
+                 align="lrrrrrr", notes=[NOTE_ORACLE])
+
+
+def class_table(items: pd.DataFrame) -> Any:
+    from affprobe.tables import Table
+
+    rows = []
+    for name in AFFORDANCES:
+        part = items[items["affordance"] == name]
+        if part.empty:
+            continue
+        rows.append([name, str(len(part)), f"{100 * part['routed_correct'].mean():.1f}",
+                     f"{100 * part['on_part'].mean():.1f}",
+                     f"{100 * part['oracle_on_part'].mean():.1f}",
+                     _deg(part["normal_error_deg"].dropna().astype(float).mean()),
+                     _deg(part["oracle_normal_error_deg"].dropna().astype(float).mean())])
+    return Table(["Affordance", "Queries", "Routing acc. (%)", "On part (%)",
+                  "On part, oracle (%)", "Normal err. (°)", "Normal err., oracle (°)"], rows,
+                 caption="End-to-end by required affordance", align="lrrrrrr",
+                 notes=[NOTE_ORACLE])
+
+
+def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
+    """Per required affordance: the on-part rate (left) and the mean normal error (right),
+    router vs oracle router."""
+    from affprobe.figures import figure_and_axes
+
+    fig, axes = figure_and_axes(ax, ncols=2, width=5.0, height=3.4)
+    names = [a for a in AFFORDANCES if (items["affordance"] == a).any()]
+    x = np.arange(len(names))
+    groups = items.groupby("affordance")
+    panels = (("on_part", "oracle_on_part", 100.0, "on part (%)"),
+              ("normal_error_deg", "oracle_normal_error_deg", 1.0, "normal error (°)"))
+    for axis, (mine, oracle, scale, title) in zip(axes, panels, strict=True):
+        for offset, column, label in ((-0.2, mine, "router"), (0.2, oracle, "oracle router")):
+            values = [scale * groups.get_group(a)[column].dropna().astype(float).mean()
+                      for a in names]
+            axis.bar(x + offset, np.nan_to_num(values), width=0.4, label=label)
+        axis.set_xticks(x, names, rotation=45, ha="right")
+        axis.set_ylabel(title)
+    axes[0].set_ylim(0, 100)
+    axes[0].legend(fontsize="small")
+    return fig
+
+
+def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
+                 decode: Callable[..., Any] | None = None, note: str = "") -> dict[str, Any]:
+    """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary."""
+    from affprobe.act.answer import check_parts, load_actor
+    from affprobe.figures import save_figure
+    from affprobe.io import write_json, write_text
+    from affprobe.runfolder import mark_folder, output_folder
+    from affprobe.umd import UMDDataset
+
+    UMDDataset(config.data)  # a missing data folder: one error, before any output
+    check_parts(config)
+    with output_folder(out, ACT_EVAL) as folder:
+        actor = load_actor(config)
+        seed = actor.router.seed if config.seed is None else config.seed
+        items = evaluate(actor, config.data, seed=seed, split=config.split,
+                         frames=config.frames, decode=decode)
+        summary = summarise(items)
+        write_text(folder / "items.csv", items.to_csv(index=False))
+        overall, classes = summary_table(summary), class_table(items)
+        overall.write(folder, "act_eval")
+        classes.write(folder, "act_eval_classes")
+        save_figure(plot_act_eval(items), folder / "act_eval.png")
+        write_json(folder / "summary.json", {"seed": seed, **summary, "models": actor.models})
+        lines = ["# End-to-end evaluation (affprobe act-eval)", ""]
+        if note:
+            lines += [note, ""]
+        lines += [f"{len(items)} pairs: the held-out phrasings of the router's phrase split "
+                  f"(seed {seed}) x {config.frames} {config.split} frame(s) of each object of "
+                  f"`{config.data}`; router layer {actor.router.layer}.", "",
+                  overall.markdown(), *[f"_{n}_" for n in overall.notes], "",
+                  classes.markdown(), "", "![on-part rate and normal error](act_eval.png)", ""]
+        write_text(folder / "REPORT.md", "\n".join(lines))
+        mark_folder(folder, ACT_EVAL, config, seed=seed, summary=summary, models=actor.models)
+    return summary
+

@@ -1,0 +1,199 @@
+"""The generic engine: pooled states of every layer for any supported Hugging Face model.
+
+What every model allows, without its internals: each unique input is computed once (the sample
+protocol dedupes them, so ``image_only`` runs once per image and ``instruction_only`` once per
+instruction), and the inputs of one image (or a batch of text-only inputs) run as one batch, one
+forward pass with ``output_hidden_states=True`` (the Hugging Face ``hidden_states`` convention:
+0 = the token embeddings, i = output of decoder layer i, the last after the final norm where the
+model has one) and the language-model head on the last position only.
+
+Each input is written in the model's prompt format (:mod:`probing.extract.formats`) and encoded
+by its processor (or tokenizer) alone, batch 1 and unpadded, exactly as a per-sample forward
+would see it; the batch is then assembled here:
+
+* sequence fields (``input_ids``, ``attention_mask``, ``token_type_ids``, ``mm_token_type_ids``)
+  are padded on the left for a decoder (so the last prompt token is the last column) and on the
+  right for an encoder (whose absolute positions start at 0 for every row); every other field
+  (pixels, grids, tile masks) is concatenated along its first axis, as the processor batches it;
+* positions: a decoder's ``position_ids`` count the row's own tokens from the model's first
+  position (0; PaliGemma's 1), so padding shifts nothing; an M-RoPE model (Qwen2-VL,
+  Qwen2.5-VL: ``get_rope_index``) computes its 3-D positions from the attention mask itself
+  when an image is shown;
+* pooling reads the attention mask: the last non-pad token, or the mean over the non-pad
+  tokens (every prompt token, image tokens included, as on the Qwen3-VL path).
+
+Example:
+    >>> from probing.samples import InputKey
+    >>> engine = GenericEngine(tiny_loaded, "last", {i.id: i for i in tiny_instructions})
+    >>> keys = [InputKey("", i.id) for i in tiny_instructions[:3]]
+    >>> engine.states(keys).shape                     # [batch, L+1, d], float32
+    torch.Size([3, 5, 64])
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from probing.config import POOLS
+from probing.extract.formats import prompt_format
+from probing.extract.inputs import load_image
+from probing.models import LoadedModel
+from probing.samples import InputKey
+from probing.transforms import ImageTransform, apply_image_transform
+
+#: Fields padded along the sequence; every other processor output is concatenated.
+SEQUENCE_FIELDS: tuple[str, ...] = ("input_ids", "attention_mask", "token_type_ids",
+                                    "mm_token_type_ids")
+#: The first position id of model types that do not count from 0.
+FIRST_POSITION: dict[str, int] = {"paligemma": 1}
+_DROPPED = ("labels",)
+
+
+def condition_of(key: InputKey) -> str:
+    """The condition whose prompt an input uses (``mismatched`` writes as ``full``)."""
+    if not key.image:
+        return "instruction_only"
+    return "full" if key.instruction else "image_only"
+
+
+class GenericEngine:
+    """Pooled states ``[B, L+1, d]`` (float32) of batches of inputs of a loaded model.
+
+    Args:
+        loaded: a model from :func:`probing.models.load_model` (any supported kind).
+        pool: ``"last"`` or ``"mean"``.
+        instructions: instruction id -> instruction (``.text``).
+        image_transform: applied to every image before the processor sees it.
+    """
+
+    def __init__(
+        self,
+        loaded: LoadedModel,
+        pool: str,
+        instructions: Mapping[str, Any],
+        image_transform: str | ImageTransform = "native",
+    ):
+        if pool not in POOLS:
+            raise ValueError(f"unknown pool {pool!r}; expected one of {', '.join(POOLS)}")
+        self.loaded = loaded
+        self.pool = pool
+        self.instructions = instructions
+        self.image_transform = image_transform
+        self.name = loaded.engine
+        self.format = prompt_format(loaded)
+        self.prompt_format = self.format.name
+        model = loaded.model
+        model_type = getattr(model.config, "model_type", None)
+        self.left = loaded.kind != "encoder"
+        self.first_position = FIRST_POSITION.get(model_type, 0)
+        self.mrope = hasattr(getattr(model, "model", None), "get_rope_index")
+        self.accepts = set(inspect.signature(model.forward).parameters)
+        tokenizer = loaded.tokenizer
+        pad = tokenizer.pad_token_id
+        self.pad_id = int(pad if pad is not None else tokenizer.eos_token_id or 0)
+        self._image: tuple[str, Any] = ("", None)
+
+    def close(self) -> None:
+        """Nothing to release (the engine holds no hooks)."""
+
+    def prompt(self, key: InputKey) -> str:
+        text = self.instructions[key.instruction].text if key.instruction else None
+        return self.format.render(self.loaded, condition_of(key), text)
+
+    def templates(self, conditions: Sequence[str]) -> dict[str, str]:
+        """The manifest's ``templates``: each condition's text in the model's prompt format."""
+        return self.format.templates(self.loaded, conditions)
+
+    def lengths(self, keys: Sequence[InputKey]) -> list[int]:
+        """Token counts of the inputs' texts (before image tokens are expanded), for batching."""
+        texts = [self.prompt(k) for k in keys]
+        return [len(ids) for ids in self.loaded.tokenizer(texts)["input_ids"]] if texts else []
+
+    def _load(self, path: str) -> Any:
+        if self._image[0] != path:
+            image = apply_image_transform(load_image(path), self.image_transform)
+            self._image = (path, image)
+        return self._image[1]
+
+    def encode(self, key: InputKey) -> dict[str, Any]:
+        """One input's model inputs as the processor gives them: batch 1, unpadded."""
+        image = self._load(key.image) if key.image else None
+        inputs = self.format.encode(self.loaded, self.prompt(key), image)
+        return {k: v for k, v in inputs.items() if k not in _DROPPED}
+
+    def collate(self, items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """One batch of :meth:`encode` outputs: sequence fields padded (left for a decoder),
+        the rest concatenated; with the decoder's ``position_ids``."""
+        import torch
+
+        width = max(item["input_ids"].shape[1] for item in items)
+        batch: dict[str, Any] = {}
+        for name in items[0]:
+            values = [item[name] for item in items]
+            if name not in SEQUENCE_FIELDS:
+                batch[name] = torch.cat(values)
+                continue
+            fill = self.pad_id if name == "input_ids" else 0
+            padded = torch.full((len(values), width), fill, dtype=values[0].dtype)
+            for row, value in enumerate(values):
+                n = value.shape[1]
+                if self.left:
+                    padded[row, width - n :] = value[0]
+                else:
+                    padded[row, :n] = value[0]
+            batch[name] = padded
+        mask = batch["attention_mask"]
+        images = any(name not in SEQUENCE_FIELDS for name in batch)
+        if self.left and "position_ids" in self.accepts and not (self.mrope and images):
+            batch["position_ids"] = (mask.cumsum(1) - 1).clamp(min=0) + self.first_position
+        return batch
+
+    def _pool(self, mask: Any) -> Callable[[Any], Any]:
+        import torch
+
+        if self.pool == "last":
+            width = mask.shape[1]
+            last = width - 1 - mask.flip(1).argmax(1)  # the last non-pad column of each row
+            rows = torch.arange(mask.shape[0], device=mask.device)
+            return lambda h: h[rows, last].float()
+        weights = mask.float()[..., None]
+        return lambda h: (h.float() * weights).sum(1) / weights.sum(1)
+
+    def states(self, keys: Sequence[InputKey]) -> Any:
+        """States ``[B, L+1, d]`` (float32) of one batch of inputs, in one forward pass."""
+        import torch
+
+        batch = self.collate([self.encode(k) for k in keys])
+        device = self.loaded.device
+        batch = {k: v.to(device) for k, v in batch.items() if k in self.accepts}
+        for name, value in (("use_cache", False), ("logits_to_keep", 1)):
+            if name in self.accepts:
+                batch[name] = value
+        with torch.inference_mode():
+            out = self.loaded.model(**batch, output_hidden_states=True, return_dict=True)
+        hidden = out.hidden_states
+        if len(hidden) != self.loaded.num_layers:
+            raise RuntimeError(
+                f"{self.loaded.path}: the model returned {len(hidden)} hidden states, its config "
+                f"describes {self.loaded.num_layers}"
+            )
+        reduce = self._pool(batch["attention_mask"])
+        return torch.stack([reduce(h) for h in hidden], dim=1)
+
+    def compute(self, unit: Any, dtype: str, tick: Callable[[int], None]
+                ) -> tuple[list[InputKey], np.ndarray]:
+        """The states of one unit of work (:class:`probing.extract.plan.Unit`), batch by
+        batch, as ``(keys, [n, L+1, d] array)``."""
+        import torch
+
+        keys: list[InputKey] = []
+        blocks = []
+        for batch in unit.batches:
+            blocks.append(self.states(batch))
+            keys += batch
+            tick(len(batch))
+        return keys, torch.cat(blocks).cpu().numpy().astype(dtype, copy=False)

@@ -1,0 +1,446 @@
+"""The probe as a router: which affordance an (image, instruction) needs, read at one layer.
+
+:func:`fit_router` fits one of the toolkit's probes (:mod:`probing.probes`, the sweep's settings
+and standardisation) on the ``full`` states of one layer of a store, on the seed's phrase-split
+training rows, scores it on the held-out phrasings, and writes a self-describing router folder
+(``probe router``; ``docs/probing.md``, "Router"):
+
+``router.json``          the classes (names and taxonomy ids, in probability order), the layer,
+                         pooling and image transform, the VLA's name, config hash and weights
+                         fingerprint (from the store's manifest), the probe and its settings,
+                         the phrase-split accuracy and its seed, the split's sizes, the store,
+                         how the layer was chosen, and the size and SHA-256 of the weights;
+``weights.safetensors``  ``mean`` and ``scale`` (the standardisation), then ``coef`` ``[K, d]``
+                         and ``intercept`` ``[K]`` (linear) or ``w1`` ``[d, H]``, ``b1``, ``w2``
+                         ``[H, K]``, ``b2`` (MLP);
+``run.json``             kind ``probe router``, the :class:`~probing.config.RouterConfig`.
+
+:func:`load_router` reads it back (checking the weights against their recorded digest);
+:meth:`Router.check_model` refuses a VLA other than the store's, by its fingerprints; and
+:func:`query_states` (:mod:`probing.extract.query`) computes a query's state at the router's
+layer with an early exit, so a router answers a query without the layers after its own.
+
+Example:
+    >>> import numpy as np
+    >>> router = Router(classes=("grasp", "cut"), class_ids=(1, 2), layer=2, pooling="last",
+    ...                 image_transform="native", model="tiny", config_hash="c",
+    ...                 weights_fingerprint="w", probe="linear", accuracy=1.0, seed=42,
+    ...                 weights={"coef": np.eye(2), "intercept": np.zeros(2)})
+    >>> router.predict_proba(np.array([[3.0, 0.0], [0.0, 3.0]])).argmax(1)
+    array([0, 1])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from affprobe.errors import AffprobeError, CorruptFileError
+from affprobe.io import atomic_path, read_json, write_json
+from affprobe.runfolder import (
+    folder_kind,
+    mark_folder,
+    output_folder,
+    remove_temporaries,
+)
+from affprobe.taxonomy import ID_TO_AFFORDANCE
+from probing.config import POOLS, PROBES, RouterConfig
+from probing.extract.query import Query, query_states
+from probing.results import SWEEP_KIND
+from probing.store import Store, check_record, file_record, memmap_states, open_store
+
+__all__ = ["ROUTER_KIND", "ModelMismatchError", "Router", "fit_router", "load_router",
+           "query_states", "save_router", "select_layer"]
+
+#: The ``run.json`` kind of a router folder: the command that makes it.
+ROUTER_KIND = "probe router"
+ROUTER_FILE = "router.json"
+WEIGHTS_FILE = "weights.safetensors"
+FORMAT_VERSION = 1
+#: The tensors of each probe kind, after ``mean`` and ``scale``.
+PROBE_TENSORS: dict[str, tuple[str, ...]] = {
+    "linear": ("coef", "intercept"),
+    "mlp": ("w1", "b1", "w2", "b2"),
+}
+#: The manifest entries a store needs for a router.
+STORE_KEYS: tuple[str, ...] = ("model", "config_hash", "weights_fingerprint", "pooling")
+_REFIT = "fit it again with probe router"
+
+
+class ModelMismatchError(AffprobeError, ValueError):
+    """The VLA given to a router is not the one its store was extracted from."""
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    logits = logits - logits.max(1, keepdims=True)
+    p = np.exp(logits)
+    return p / p.sum(1, keepdims=True)
+
+
+@dataclass
+class Router:
+    """A fitted router, self-describing.
+
+    Attributes:
+        classes: affordance names, in probability order; class_ids: their taxonomy ids (1..7).
+        layer: the ``hidden_states`` index it reads; pooling: ``last`` or ``mean``.
+        image_transform: the store's image transform (:mod:`probing.transforms`).
+        model, config_hash, weights_fingerprint: the VLA the store came from (its manifest).
+        probe: ``linear`` or ``mlp``.
+        accuracy, seed: the phrase-split test accuracy of these weights, and its seed.
+        weights: ``coef`` ``[K, d]`` and ``intercept`` ``[K]`` (linear), or ``w1`` ``[d, H]``,
+            ``b1`` ``[H]``, ``w2`` ``[H, K]``, ``b2`` ``[K]`` (MLP), on standardised states.
+        mean, scale: the standardisation ``(x - mean) / scale`` (None: none, the weights read
+            raw states).
+        settings: the probe's hyper-parameters; details: what else ``router.json`` records
+            (split sizes, the store, how the layer was chosen).
+        path: the folder it was loaded from (None: built in memory).
+    """
+
+    classes: tuple[str, ...]
+    class_ids: tuple[int, ...]
+    layer: int
+    pooling: str
+    image_transform: str
+    model: str
+    config_hash: str
+    weights_fingerprint: str
+    probe: str
+    accuracy: float
+    seed: int
+    weights: Mapping[str, np.ndarray] = field(default_factory=dict)
+    mean: np.ndarray | None = None
+    scale: np.ndarray | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    def __post_init__(self) -> None:
+        self.classes = tuple(str(c) for c in self.classes)
+        self.class_ids = tuple(int(i) for i in self.class_ids)
+        self.layer, self.seed, self.accuracy = int(self.layer), int(self.seed), float(self.accuracy)
+        self.weights = {k: np.asarray(v) for k, v in self.weights.items()}
+        self._check()
+
+    def _check(self) -> None:
+        where = f"router {self.path}" if self.path else "router"
+        if len(self.classes) != len(self.class_ids) or len(self.classes) < 2:
+            raise ValueError(f"{where}: {len(self.classes)} class names for "
+                             f"{len(self.class_ids)} ids; expected matching lists of 2 or more")
+        wrong = [(n, i) for n, i in zip(self.classes, self.class_ids, strict=True)
+                 if ID_TO_AFFORDANCE.get(i) != n]
+        if wrong:
+            raise ValueError(f"{where}: class {wrong[0][0]!r} with id {wrong[0][1]} is not an "
+                             f"affordance of the taxonomy ({ID_TO_AFFORDANCE})")
+        if self.probe not in PROBES:
+            raise ValueError(f"{where}: unknown probe {self.probe!r}; expected one of "
+                             f"{', '.join(PROBES)}")
+        if self.pooling not in POOLS:
+            raise ValueError(f"{where}: unknown pooling {self.pooling!r}; expected one of "
+                             f"{', '.join(POOLS)}")
+        names = PROBE_TENSORS[self.probe]
+        missing = [n for n in names if n not in self.weights]
+        if missing:
+            raise ValueError(f"{where}: a {self.probe} router needs the weights {list(names)}; "
+                             f"missing {missing}")
+        K, d = len(self.classes), self.hidden_size
+        w = self.weights
+        if self.probe == "linear":
+            shapes = {"coef": (K, d), "intercept": (K,)}
+        else:
+            H = w["w1"].shape[-1]
+            shapes = {"w1": (d, H), "b1": (H,), "w2": (H, K), "b2": (K,)}
+        if (self.mean is None) != (self.scale is None):
+            raise ValueError(f"{where}: give both mean and scale, or neither")
+        if self.mean is not None:
+            self.mean, self.scale = np.asarray(self.mean), np.asarray(self.scale)
+            shapes.update(mean=(d,), scale=(d,))
+        tensors = {**w, "mean": self.mean, "scale": self.scale}
+        for name, shape in shapes.items():
+            if tensors[name].shape != shape:
+                raise ValueError(f"{where}: {name} has shape {tensors[name].shape}; expected "
+                                 f"{shape} for {K} classes and {d} features")
+
+    @property
+    def hidden_size(self) -> int:
+        """``d``, the width of the states it reads."""
+        w = self.weights
+        return int(w["coef"].shape[-1] if self.probe == "linear" else w["w1"].shape[0])
+
+    def decision_function(self, states: Any) -> np.ndarray:
+        """Logits ``[N, K]`` (float64) of states ``[N, d]``."""
+        x = np.asarray(states, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.hidden_size:
+            raise ValueError(f"states have shape {x.shape}; the router reads [N, "
+                             f"{self.hidden_size}] (layer {self.layer} of {self.model})")
+        if self.mean is not None:
+            x = (x - self.mean.astype(np.float64)) / self.scale.astype(np.float64)
+        w = {k: v.astype(np.float64) for k, v in self.weights.items()}
+        if self.probe == "linear":
+            return x @ w["coef"].T + w["intercept"]
+        return np.maximum(x @ w["w1"] + w["b1"], 0.0) @ w["w2"] + w["b2"]
+
+    def predict_proba(self, states: Any) -> np.ndarray:
+        """Class probabilities ``[N, K]`` (float64, rows sum to 1) of states ``[N, d]``."""
+        return _softmax(self.decision_function(states))
+
+    def predict(self, states: Any) -> np.ndarray:
+        """The routed affordance ids ``[N]`` (ties to the first class)."""
+        return np.asarray(self.class_ids)[self.decision_function(states).argmax(1)]
+
+    def check_model(self, loaded: Any) -> None:
+        """Refuse a loaded VLA whose config hash or weights fingerprint differs from those of
+        the model the router's store was extracted from (``ModelMismatchError``, naming both)."""
+        ours = (self.config_hash, self.weights_fingerprint)
+        theirs = (loaded.config_hash, loaded.weights_fingerprint)
+        if ours == theirs:
+            return
+        differs = "weights fingerprint" if ours[1] != theirs[1] else "config hash"
+        raise ModelMismatchError(
+            f"{self.path or 'the router'} was fitted on states of {self.model!r} (weights "
+            f"fingerprint {self.weights_fingerprint}, config hash {self.config_hash}), but the VLA "
+            f"{loaded.name!r} at {loaded.path} has weights fingerprint {theirs[1]}, config hash "
+            f"{theirs[0]} (its {differs} differs); load the VLA the router's store was "
+            "extracted from, or extract a store of this VLA (probe extract) and fit a router on "
+            "it (probe router)"
+        )
+
+    def route(self, loaded: Any, queries: Sequence[Query], batch_size: int = 8) -> np.ndarray:
+        """Class probabilities ``[N, K]`` of ``(image, instruction)`` queries: the VLA checked
+        (:meth:`check_model`), run to the router's layer (:func:`query_states`), the probe."""
+        self.check_model(loaded)
+        states = query_states(loaded, queries, self.layer, self.pooling, self.image_transform,
+                              batch_size)
+        return self.predict_proba(states)
+
+    def tensors(self) -> dict[str, np.ndarray]:
+        """What ``weights.safetensors`` holds."""
+        standard = {} if self.mean is None else {"mean": self.mean, "scale": self.scale}
+        return {**standard, **{k: self.weights[k] for k in PROBE_TENSORS[self.probe]}}
+
+    def record(self) -> dict[str, Any]:
+        """What ``router.json`` holds, but the weights' file record."""
+        fields = [f.name for f in dataclasses.fields(self)
+                  if f.name not in ("weights", "mean", "scale", "details", "path")]
+        out = {"format": FORMAT_VERSION, **{k: getattr(self, k) for k in fields}}
+        out["hidden_size"] = self.hidden_size
+        out["standardised"] = self.mean is not None
+        out["tensors"] = {k: list(v.shape) for k, v in self.tensors().items()}
+        return {**out, **self.details}
+
+
+# --- Writing and reading the folder -------------------------------------------------------
+
+
+def _write(router: Router, folder: Path) -> Path:
+    """``weights.safetensors``, then ``router.json`` (the folder is a router once it exists)."""
+    from safetensors.numpy import save_file
+
+    with atomic_path(folder / WEIGHTS_FILE) as tmp:
+        save_file({k: np.ascontiguousarray(v) for k, v in router.tensors().items()}, str(tmp))
+    record = {**router.record(), "files": {WEIGHTS_FILE: file_record(folder / WEIGHTS_FILE)}}
+    write_json(folder / ROUTER_FILE, record)
+    router.path = folder
+    return folder
+
+
+def save_router(router: Router, out: str | os.PathLike[str]) -> Path:
+    """Write a router built in memory (e.g. with weights set by hand) as a router folder."""
+    with output_folder(out, ROUTER_KIND) as folder:
+        remove_temporaries(folder)
+        mark_folder(folder, ROUTER_KIND, {"source": "save_router: a router built in memory"},
+                    model=router.model)
+        return _write(router, folder)
+
+
+def load_router(folder: str | os.PathLike[str]) -> Router:
+    """Read a router folder; its weights must match the size and SHA-256 ``router.json``
+    records. Errors name the file and what to do."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    folder = Path(folder)
+    file = folder / ROUTER_FILE
+    if not file.is_file():
+        kind = folder_kind(folder) if folder.is_dir() else None
+        made = f" (it was made by `{kind}`)" if kind and kind != ROUTER_KIND else ""
+        raise FileNotFoundError(f"{file} is missing: {folder} is not a router folder{made}; "
+                                "make one with probe router")
+    record = read_json(file, fix=_REFIT)
+    names = [f.name for f in dataclasses.fields(Router)
+             if f.name not in ("weights", "mean", "scale", "details", "path")]
+    missing = [k for k in (*names, "files") if not isinstance(record, dict) or k not in record]
+    if missing:
+        raise CorruptFileError(f"{file}: missing {missing}; {_REFIT}")
+    weights = folder / WEIGHTS_FILE
+    expected = record["files"].get(WEIGHTS_FILE, {})
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights} is missing; {_REFIT}")
+    check_record(weights, file_record(weights), expected, file, _REFIT)
+    try:
+        tensors = load_file(str(weights))
+    except SafetensorError as err:
+        raise CorruptFileError(f"{weights}: not a readable safetensors file ({err}); "
+                               f"{_REFIT}") from None
+    known = {*names, "format", "hidden_size", "standardised", "tensors", "files"}
+    return Router(
+        **{k: record[k] for k in names},
+        weights={k: v for k, v in tensors.items() if k not in ("mean", "scale")},
+        mean=tensors.get("mean"),
+        scale=tensors.get("scale"),
+        details={k: v for k, v in record.items() if k not in known},
+        path=folder,
+    )
+
+
+# --- Fitting ------------------------------------------------------------------------------
+
+
+def select_layer(sweep: str | os.PathLike[str], store: Store, probe: str) -> dict[str, Any]:
+    """The layer of highest mean full-condition accuracy of ``probe`` for the store's model in a
+    sweep folder (or the ``sweep/`` of a ``probe run`` folder), ties to the lower layer; returns
+    the choice with why (``layer``, ``rule``, ``sweep``, ``seeds``, ``accuracy_by_layer``)."""
+    from probing.results import load_sweep
+
+    folder = Path(sweep)
+    if folder_kind(folder) != SWEEP_KIND and (folder / "sweep").is_dir():
+        folder = folder / "sweep"
+    result = load_sweep(folder)
+    run = result.runs[0]
+    swept = [s for s in run["stores"] if s.get("model") == store.model]
+    for key in ("prompt_set_hash", "image_set_hash"):
+        if swept and swept[0].get(key) != store.manifest.get(key):
+            raise ValueError(f"sweep {folder} swept a store of {store.model!r} with another "
+                             f"{key} than {store.path}; pass the sweep of this store")
+    summary = result.summary
+    rows = summary[(summary["model"] == store.model) & (summary["condition"] == "full")
+                   & (summary["probe"] == probe) & (summary["metric"] == "accuracy")]
+    if rows.empty:
+        have = sorted({f"{m}/{p}" for m, p in zip(summary["model"], summary["probe"],
+                                                   strict=True)})
+        raise ValueError(f"sweep {folder} has no full-condition {probe} accuracy of model "
+                         f"{store.model!r} (it has {', '.join(have)}); sweep this store with "
+                         f"--probes {probe}")
+    by_layer = rows.set_index("layer")["mean"].sort_index()
+    layer = int(by_layer.idxmax())  # the first maximum: ties go to the lower layer
+    seeds = [int(s) for s in run["config"]["seeds"]]
+    return {
+        "layer": layer,
+        "rule": f"the layer of highest mean full-condition accuracy of the {probe} probe for "
+                f"{store.model} over the sweep's seeds (ties to the lower layer)",
+        "sweep": str(folder.resolve()),
+        "split": run["config"].get("split"),
+        "seeds": seeds,
+        "accuracy": float(by_layer[layer]),
+        "accuracy_by_layer": {int(k): float(v) for k, v in by_layer.items()},
+    }
+
+
+def _store_entries(store: Store) -> dict[str, Any]:
+    missing = [k for k in STORE_KEYS if k not in store.manifest]
+    if missing:
+        raise ValueError(f"{store.path}/manifest.json records no {', '.join(missing)}: a router "
+                         "needs the VLA's fingerprints and pooling; extract the "
+                         "store with probe extract")
+    if "full" not in store.conditions:
+        raise ValueError(f"store {store.path} has no full condition (it has "
+                         f"{', '.join(store.conditions)}); a router is fitted on full")
+    entries = {k: store.manifest[k] for k in STORE_KEYS}
+    # a store that records no transform was extracted before transforms existed: native images
+    transform = store.manifest.get("image_transform", "native")
+    entries["image_transform"] = transform["name"] if isinstance(transform, dict) else transform
+    return entries
+
+
+def fit_router(
+    store: str | os.PathLike[str] | Store,
+    out: str | os.PathLike[str],
+    config: RouterConfig | None = None,
+) -> Router:
+    """Fit a router on ``store`` (its ``full`` states at ``config.layer``) and write it to
+    ``out`` (new, empty, or a ``probe router`` folder); returns the fitted router.
+
+    The store's files are verified (sizes and SHA-256) before anything is fitted.
+    """
+    import torch
+
+    from affprobe.device import default_threads, resolve_device, torch_threads
+    from probing.layer_sweep import make_splits
+    from probing.probes import fit_linear_stack, fit_mlp_stack
+
+    config = (config or RouterConfig()).validate()
+    store = store if isinstance(store, Store) else open_store(store)
+    entries = _store_entries(store)
+    states_file = store.states_file("full")
+    num_states = int(memmap_states(states_file).shape[1])
+    choice = None
+    layer = config.fixed_layer
+    if layer is None:
+        choice = select_layer(config.sweep, store, config.probe)
+        layer = choice["layer"]
+    if not 0 <= layer < num_states:
+        raise ValueError(f"layer {layer} is out of range: store {store.path} has hidden states "
+                         f"0..{num_states - 1} (0 = embeddings)")
+    ids = store.index["affordance_id"].to_numpy()
+    classes = np.unique(ids)
+    y = np.searchsorted(classes, ids)
+    train, test = make_splits(store.index, [config.seed], "phrase", classes)
+    with output_folder(out, ROUTER_KIND) as folder:
+        remove_temporaries(folder)
+        mark_folder(folder, ROUTER_KIND, asdict(config), store=str(store.path), layer=layer)
+        store.verify(["full"])
+        X = np.array(memmap_states(states_file)[:, layer], dtype=np.float32)
+        if not np.isfinite(X).all():
+            raise ValueError(f"{states_file} has NaN or infinite states at layer {layer}; "
+                             "re-extract this store")
+        device = resolve_device(config.device)
+        with torch_threads(default_threads(device, X.shape[1], few_cores=True)):
+            Xt = torch.from_numpy(X)[None].to(device)
+            yt, tt = torch.from_numpy(y).to(device), torch.from_numpy(train).to(device)
+            if config.probe == "linear":
+                settings = asdict(config.linear)
+                stack = fit_linear_stack(Xt, yt, tt, len(classes), **settings)
+                weights = {"coef": stack.coef, "intercept": stack.intercept}
+            else:
+                settings = asdict(config.mlp)
+                stack = fit_mlp_stack(Xt, yt, tt, len(classes), seeds=[config.seed],
+                                      layer_ids=[layer], **settings)
+                weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
+        numpy = {k: v[0, 0].cpu().numpy() for k, v in weights.items()}
+        router = Router(
+            classes=tuple(ID_TO_AFFORDANCE[int(c)] for c in classes),
+            class_ids=tuple(int(c) for c in classes),
+            layer=layer,
+            pooling=entries["pooling"],
+            image_transform=entries["image_transform"],
+            model=entries["model"],
+            config_hash=entries["config_hash"],
+            weights_fingerprint=entries["weights_fingerprint"],
+            probe=config.probe,
+            accuracy=0.0,
+            seed=config.seed,
+            weights=numpy,
+            mean=stack.mean[0, 0].cpu().numpy(),
+            scale=stack.scale[0, 0].cpu().numpy(),
+            settings=settings,
+        )
+        router.accuracy = float(np.mean(router.predict(X[test[0]]) == ids[test[0]]))
+        router.details = {
+            "condition": "full",
+            "split": {"kind": "phrase", "seed": config.seed, "n_train": int(train[0].sum()),
+                      "n_test": int(test[0].sum())},
+            "store": {"path": str(store.path.resolve()), "num_layers": num_states,
+                      **{k: store.manifest.get(k) for k in ("prompt_set_hash", "image_set_hash")}},
+            "layer_choice": choice or {"layer": layer, "rule": "given (--layer)"},
+        }
+        if choice and config.seed in choice["seeds"]:
+            choice["note"] = (f"the layer was chosen on the sweep's test accuracy, whose seeds "
+                              f"include {config.seed}: this accuracy was seen in the choice")
+        _write(router, folder)
+        return router

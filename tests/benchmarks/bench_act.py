@@ -1,0 +1,122 @@
+"""Benchmark ``affprobe act`` per query, by stage, against running the VLA to its last layer.
+
+Not a test. On the tiny models (the registry's random ``tiny`` Qwen3-VL, a linear router set by
+hand at ``--layer``, an untrained narrow decoder over the tiny DINOv2, on synthetic 120x160
+scenes), CPU, one thread by default::
+
+    .venv/bin/python tests/benchmarks/bench_act.py
+    .venv/bin/python tests/benchmarks/bench_act.py --layer 1 --queries 32 --threads 2
+
+Stages: the VLA to the router's layer (the early exit), the router, the decoder, the packet.
+The baseline runs the same queries' VLA forward to its last decoder layer (``query_states`` at
+the last ``hidden_states`` index). Records a Markdown table in ``docs/benchmarks.md``
+(section ``act``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--layer", type=int, default=2, help="the router's hidden_states index")
+    parser.add_argument("--queries", type=int, default=24, help="queries timed")
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes (best is kept)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--no-record", action="store_true", help="print only")
+    args = parser.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from affprobe.act import Actor, Query
+    from affprobe.runfolder import mark_folder
+    from affprobe.synth import render_dataset
+    from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES
+    from affprobe.umd import UMDDataset
+    from probing.models import load_model
+    from probing.router import Router, query_states
+    from prompts import load_instructions
+    from segmentation.checkpoint import load_run, save_weights
+    from segmentation.config import TrainConfig
+    from segmentation.model import build_model
+
+    work = Path(tempfile.mkdtemp(prefix="bench-act-"))
+    scenes = render_dataset(work / "umd", 2, 2, height=120, width=160, progress=False,
+                            categories=["knife", "mug", "bowl"])
+    config = TrainConfig(data=str(scenes), out=str(work / "run"), backbone="tiny", crop=112,
+                         size=56, normals_source="file", normals_cache="none")
+    torch.manual_seed(0)
+    mark_folder(work / "run", "segment train", config)
+    save_weights(build_model(config), work / "run" / "best.safetensors", config.arch)
+    decoder, config = load_run(work / "run")
+    loaded = load_model("tiny", dtype="float32", device="cpu")
+    rng = np.random.default_rng(0)
+    router = Router(classes=AFFORDANCES, class_ids=tuple(AFFORDANCE_IDS.values()),
+                    layer=args.layer, pooling="last", image_transform="native",
+                    model=loaded.name, config_hash=loaded.config_hash,
+                    weights_fingerprint=loaded.weights_fingerprint, probe="linear",
+                    accuracy=0.0, seed=0,
+                    weights={"coef": rng.normal(size=(7, loaded.hidden_size)),
+                             "intercept": np.zeros(7)})
+    actor = Actor(loaded, router, decoder, config, batch_size=1)
+    frames = UMDDataset(scenes).frames()
+    texts = [i.text for i in load_instructions()]
+    queries = [Query(frames[k % len(frames)].rgb_path, texts[(7 * k) % len(texts)],
+                     frames[k % len(frames)].depth_path) for k in range(args.queries)]
+    list(actor.act_many(queries[:2]))  # warm-up
+
+    best: dict[str, float] = {}
+    for _ in range(args.repeats):
+        results = list(actor.act_many(queries))
+        stages = {k: float(np.mean([r.timings[k] for r in results])) for k in results[0].timings}
+        start = time.perf_counter()
+        for q in queries:
+            query_states(loaded, [(q.image, q.instruction)], loaded.num_layers - 1)
+        stages["vla_full"] = (time.perf_counter() - start) / len(queries)
+        best = {k: min(v, best.get(k, np.inf)) for k, v in stages.items()}
+
+    full_total = best["total"] - best["vla"] + best["vla_full"]
+    rows = [
+        ("VLA to the router's layer (early exit)", best["vla"]),
+        ("router", best["router"]),
+        ("decoder", best["decoder"]),
+        ("packet", best["packet"]),
+        ("**act, total**", best["total"]),
+        ("VLA to its last layer (baseline)", best["vla_full"]),
+        ("act with the VLA to its last layer", full_total),
+    ]
+    body = "\n".join([
+        f"Tiny random models: `tiny` Qwen3-VL ({loaded.num_layers - 1} decoder layers, hidden "
+        f"{loaded.hidden_size}), router at hidden_states[{args.layer}], untrained decoder over "
+        f"the tiny DINOv2 (112 px crop at 56); {args.queries} queries of 120x160 synthetic "
+        f"images, one at a time, CPU, {args.threads} thread(s); best of {args.repeats} passes.",
+        "", "| stage | ms / query |", "|---|---:|",
+        *[f"| {name} | {1e3 * s:.1f} |" for name, s in rows], "",
+        f"Early exit: the VLA stage takes {best['vla'] / best['vla_full']:.2f}x the time of the "
+        f"full forward (a saving of {1 - best['vla'] / best['vla_full']:.0%}); the whole query "
+        f"{best['total'] / full_total:.2f}x.",
+    ])
+    print(body)
+    if not args.no_record:
+        from record import record
+
+        record("act", "affprobe act: latency per query by stage (early exit vs full forward)",
+               body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
