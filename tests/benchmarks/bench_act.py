@@ -1,4 +1,4 @@
-"""Benchmark ``affprobe act`` per query, by stage, against running the VLA to its last layer.
+"""Benchmark ``affprobe act`` per query, by stage, and its early exit against the full forward.
 
 Not a test. On the tiny models (the registry's random ``tiny`` Qwen3-VL, a linear router set by
 hand at ``--layer``, an untrained narrow decoder over the tiny DINOv2, on synthetic 120x160
@@ -8,9 +8,11 @@ scenes), CPU, one thread by default::
     .venv/bin/python tests/benchmarks/bench_act.py --layer 1 --queries 32 --threads 2
 
 Stages: the VLA to the router's layer (the early exit), the router, the decoder, the packet.
-The baseline runs the same queries' VLA forward to its last decoder layer (``query_states`` at
-the last ``hidden_states`` index). Records a Markdown table in ``docs/benchmarks.md``
-(section ``act``).
+The early exit is then timed against the full forward through the same call
+(``query_states`` at the router's layer, and at the last ``hidden_states`` index), alternating
+query by query, for ``tiny`` and for the bench-size random Qwen3-VL of ``bench_extract.py``
+(8 layers, hidden 256; router at its middle layer). Records Markdown tables in
+``docs/benchmarks.md`` (section ``act``).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def main() -> int:
     from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES
     from affprobe.umd import UMDDataset
     from probing.models import load_model
-    from probing.router import Router, query_states
+    from probing.router import Router
     from prompts import load_instructions
     from segmentation.checkpoint import load_run, save_weights
     from segmentation.config import TrainConfig
@@ -82,32 +84,30 @@ def main() -> int:
     for _ in range(args.repeats):
         results = list(actor.act_many(queries))
         stages = {k: float(np.mean([r.timings[k] for r in results])) for k in results[0].timings}
-        start = time.perf_counter()
-        for q in queries:
-            query_states(loaded, [(q.image, q.instruction)], loaded.num_layers - 1)
-        stages["vla_full"] = (time.perf_counter() - start) / len(queries)
         best = {k: min(v, best.get(k, np.inf)) for k, v in stages.items()}
+    rows = [("VLA to the router's layer (early exit)", best["vla"]), ("router", best["router"]),
+            ("decoder", best["decoder"]), ("packet", best["packet"]),
+            ("**act, total**", best["total"])]
 
-    full_total = best["total"] - best["vla"] + best["vla_full"]
-    rows = [
-        ("VLA to the router's layer (early exit)", best["vla"]),
-        ("router", best["router"]),
-        ("decoder", best["decoder"]),
-        ("packet", best["packet"]),
-        ("**act, total**", best["total"]),
-        ("VLA to its last layer (baseline)", best["vla_full"]),
-        ("act with the VLA to its last layer", full_total),
-    ]
+    from bench_extract import bench_model
+
+    exits = [early_exit_row("tiny", loaded, args.layer, queries, args.repeats)]
+    bench = load_model(str(bench_model()), dtype="float32", device="cpu")
+    exits.append(early_exit_row("bench", bench, (bench.num_layers - 1) // 2, queries,
+                                args.repeats))
     body = "\n".join([
         f"Tiny random models: `tiny` Qwen3-VL ({loaded.num_layers - 1} decoder layers, hidden "
         f"{loaded.hidden_size}), router at hidden_states[{args.layer}], untrained decoder over "
         f"the tiny DINOv2 (112 px crop at 56); {args.queries} queries of 120x160 synthetic "
         f"images, one at a time, CPU, {args.threads} thread(s); best of {args.repeats} passes.",
         "", "| stage | ms / query |", "|---|---:|",
-        *[f"| {name} | {1e3 * s:.1f} |" for name, s in rows], "",
-        f"Early exit: the VLA stage takes {best['vla'] / best['vla_full']:.2f}x the time of the "
-        f"full forward (a saving of {1 - best['vla'] / best['vla_full']:.0%}); the whole query "
-        f"{best['total'] / full_total:.2f}x.",
+        *[f"| {name} | {1e3 * t:.1f} |" for name, t in rows], "",
+        "Early exit against the full forward, both through `query_states` on the same queries "
+        "(one at a time, alternating), best of the passes:", "",
+        "| VLA | decoder layers | router layer | to the router's layer | to the last layer | "
+        "ratio |", "|---|---:|---:|---:|---:|---:|",
+        *[f"| {r['name']} | {r['layers']} | {r['layer']} | {1e3 * r['exit']:.1f} ms | "
+          f"{1e3 * r['full']:.1f} ms | **{r['exit'] / r['full']:.2f}x** |" for r in exits],
     ])
     print(body)
     if not args.no_record:
@@ -116,6 +116,23 @@ def main() -> int:
         record("act", "affprobe act: latency per query by stage (early exit vs full forward)",
                body)
     return 0
+
+
+def early_exit_row(name: str, loaded, layer: int, queries, repeats: int) -> dict:
+    """Seconds per query of ``query_states`` at ``layer`` and at the last state, alternating."""
+    from probing.router import query_states
+
+    last = loaded.num_layers - 1
+    times = {"exit": np.inf, "full": np.inf}
+    for _ in range(repeats):
+        spent = {"exit": 0.0, "full": 0.0}
+        for q in queries:
+            for key, at in (("exit", layer), ("full", last)):
+                start = time.perf_counter()
+                query_states(loaded, [(q.image, q.instruction)], at)
+                spent[key] += time.perf_counter() - start
+        times = {k: min(times[k], spent[k] / len(queries)) for k in times}
+    return {"name": name, "layers": last, "layer": layer, **times}
 
 
 if __name__ == "__main__":
