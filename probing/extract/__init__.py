@@ -10,10 +10,17 @@ The data flow, one module each:
 * :mod:`~probing.extract.plan` groups them into units of work (one image with all its suffixes,
   or one batch of text), each written to a chunk file, and checks what the store folder already
   holds (resume, compatibility);
-* :mod:`~probing.extract.engine` runs the model: vision once per image, the KV cache of its
-  prefix once, the suffixes batched on it, hooks keeping one pooled slice per layer;
+* :mod:`~probing.extract.engine` runs the model: for Qwen3-VL, vision once per image, the KV
+  cache of its prefix once, the suffixes batched on it, hooks keeping one pooled slice per
+  layer; :mod:`~probing.extract.generic` runs any other image-text or text-only checkpoint on
+  left-padded batches of whole inputs, with the prompt formats of
+  :mod:`~probing.extract.formats`;
 * :mod:`~probing.extract.orchestrator` (:func:`extract_store`) ties them together, under
   ``torchrun`` too, and assembles the store (:mod:`probing.store`) from the chunks.
+
+Single queries (the router's input, :mod:`probing.router`) go through
+:mod:`~probing.extract.query`, which builds prompts exactly as the store does and stops the
+forward after one layer (:mod:`~probing.extract.early_exit`).
 """
 
 from probing.extract.orchestrator import extract_store
