@@ -44,9 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     d = subparsers.add_parser(
         "demo-act", help="the demo's answered query (after probe demo and segment demo)",
-        description="Fit a router on the probing demo's tiny store at its best layer, answer a "
-        "held-out instruction about a synthetic mug with the segmentation demo's seed-42 "
-        "decoder, evaluate end to end, and write reports/demo/act/. The models are random.")
+        description="Fit a router on the probing demo's tiny store at its best layer, evaluate "
+        "it end to end with the segmentation demo's seed-42 decoder, answer one held-out "
+        "query (the first evaluated pair with a packet on its part, else any packet, else a "
+        "mug), and write reports/demo/act/. The models are random.")
     d.add_argument("--report", default="reports/demo", metavar="DIR",
                    help="the probing demo's folder (default reports/demo)")
     d.add_argument("--out", default="reports/demo/act", metavar="DIR",

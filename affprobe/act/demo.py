@@ -32,7 +32,7 @@ DEMO_NOTE = ("The demo's models are **random**: a tiny random Qwen3-VL (the prob
              "minutes on synthetic scenes (the segmentation demo's seed 42) answers where. The "
              "answer shows the pipeline end to end; it says nothing about Psi0, Qwen3-VL or "
              "DINOv2.")
-#: The demo's query: a held-out phrasing of this pair, shown with the first test frame of the
+#: The fallback query's pair: a held-out phrasing of it, shown with the first test frame of the
 #: object.
 DEMO_PAIR = ("mug", "contain")
 DEMO_SEED = 42
