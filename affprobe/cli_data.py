@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 
 from affprobe.config import add_config_arguments, config_from_arguments
-from affprobe.synth import SynthConfig
+from affprobe.synth import SynthConfig, render_dataset
+from affprobe.umd import check_taxonomy
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,8 +34,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from affprobe.synth import render_dataset
-
     config = config_from_arguments(args.spec, args)
     root = render_dataset(
         args.out,
@@ -51,8 +50,6 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _check_taxonomy(args: argparse.Namespace) -> int:
-    from affprobe.umd import check_taxonomy
-
     limit = args.max_frames_per_instance or None
     differences = check_taxonomy(args.data, max_frames_per_instance=limit)
     for line in differences:

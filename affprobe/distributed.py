@@ -12,8 +12,28 @@ Example:
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
+
+from affprobe.errors import AffprobeError
+
+T = TypeVar("T")
+
+
+def env_rank() -> int:
+    """This process's ``RANK`` under ``torchrun`` (0 outside it), before any process group."""
+    return int(os.environ.get("RANK", "0"))
+
+
+def env_world_size() -> int:
+    """``WORLD_SIZE`` under ``torchrun`` (1 outside it), before any process group."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def is_main_process() -> bool:
+    """True on rank 0 (and outside ``torchrun``): the process that reports and owns folders."""
+    return env_rank() == 0
 
 
 @dataclass
@@ -60,6 +80,22 @@ class DistContext:
         flag = torch.tensor([1 if ok else 0], device=device)
         return bool(self.all_reduce(flag, "min").item())
 
+    def on_main(self, step: Callable[[], T], what: str) -> T | None:
+        """Run ``step`` on rank 0 alone and return its result there (None on other ranks).
+
+        If it fails, every rank stops: rank 0 with its own error, the others with one naming
+        ``what``. A collective: every rank must call it.
+        """
+        failure, result = None, None
+        if self.is_main:
+            try:
+                result = step()
+            except Exception as err:  # shared with the other ranks, then raised unchanged
+                failure = err
+        if not self.all_ok(failure is None):
+            raise failure or AffprobeError(f"{what} failed on rank 0; see its error")
+        return result
+
     def close(self) -> None:
         if self.owns_group:
             import torch.distributed as dist
@@ -70,8 +106,7 @@ class DistContext:
 
 def init_distributed(use_cuda: bool) -> DistContext:
     """Join the ``torchrun`` process group if there is one (gloo on CPU, NCCL on CUDA)."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size <= 1:
+    if env_world_size() <= 1:
         return DistContext()
     import torch.distributed as dist
 

@@ -2,13 +2,24 @@
 
 Anything a user can cause or fix (a missing or corrupt file, a read-only or full output folder,
 a folder owned by another command, a refused pickle, bad settings) becomes one line naming the
-file or value and what to do, and exit code 2. Anything else is a bug and keeps its traceback.
-``AFFPROBE_DEBUG=1`` shows the traceback of an expected failure too.
+file or value and what to do, and exit code 2. :func:`one_line` recognises exactly these:
+
+- the project's own errors, :class:`AffprobeError` and its subclasses;
+- an ``OSError`` with one of the errnos of ``_OS_HINTS`` (no space, no permission, read-only,
+  a missing path...), with the hint for it;
+- ``ValueError``, ``FileNotFoundError`` and ``FileExistsError``: the configs' ``validate()``,
+  the flag parsers and the readers raise these with a message naming the value or file (a bad
+  flag, a missing input), and the commands' tests expect one line for them.
+
+Anything else (``KeyError``, ``AttributeError``, ``TypeError``, ...) is a bug and keeps its
+traceback. ``AFFPROBE_DEBUG=1`` shows the traceback of an expected failure too.
 
 Example:
     >>> import errno
     >>> print(one_line(OSError(errno.ENOSPC, "No space left on device", "/runs/x/last.pt")))
     /runs/x/last.pt: No space left on device; free some space and run the same command again ...
+    >>> one_line(KeyError("layer")) is None
+    True
 """
 
 from __future__ import annotations
@@ -68,6 +79,4 @@ def one_line(err: BaseException) -> str | None:
         return head if hint in head else f"{head}; {hint}"
     if isinstance(err, (ValueError, FileNotFoundError, FileExistsError)):
         return str(err)
-    if isinstance(err, KeyError) and err.args:
-        return str(err.args[0])
     return None

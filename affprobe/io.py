@@ -16,6 +16,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from affprobe.errors import CorruptFileError
 from affprobe.faults import write_boundary
 
 _VERSIONED = (
@@ -185,8 +186,6 @@ def read_json(path: str | os.PathLike[str], *, fix: str = "restore it or recreat
         ...
         affprobe.errors.CorruptFileError: .../half.json: not valid JSON (...); delete the folder
     """
-    from affprobe.errors import CorruptFileError
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing; {fix}")

@@ -1,7 +1,8 @@
-"""Output folders you can trust: ownership, one process at a time, writability.
+"""Output folders you can trust: ownership, one process at a time, writability, no leftovers.
 
-Every output folder records the command that made it in its ``run.json`` (``kind``, e.g.
-``"probe extract"``). :func:`output_folder` opens a folder for a command:
+Every output folder records the command that made it in its ``run.json`` (``kind``, one of
+:data:`affprobe.kinds.FOLDER_KINDS`, e.g. ``"probe extract"``). :func:`output_folder` opens a
+folder for a command, the one way every command does:
 
 - it creates the folder, or accepts an empty one, or one the same kind of command made (to
   resume or redo it); a folder made by another kind of command, or a non-empty folder affprobe
@@ -9,14 +10,23 @@ Every output folder records the command that made it in its ``run.json`` (``kind
 - it takes an OS advisory lock (``fcntl.flock`` on ``.affprobe.lock``) for the life of the run:
   a second process on the same folder gets one line naming the folder and the holder's PID, and
   the OS releases the lock if the holder dies, so a killed run never leaves a stale lock;
-- it checks that the folder is writable before any model loads.
+- it checks that the folder is writable before any model loads;
+- under the lock, it removes the temporary files a killed run left (``.<name>.<random>.tmp``,
+  see :func:`affprobe.io.atomic_path`; a folder holding nothing else counts as empty);
+- a folder this call created is removed again if the command fails before writing anything,
+  where the kind says so (:attr:`affprobe.kinds.FolderKind.remove_unused`: the segment
+  commands').
 
 Example:
-    >>> with output_folder(scratch / "sweep", "probe sweep") as out:
-    ...     _ = mark_folder(out, "probe sweep", {"seeds": [41]})
-    >>> folder_kind(scratch / "sweep")
-    'probe sweep'
-    >>> with output_folder(scratch / "sweep", "probe report"):
+    >>> from affprobe.kinds import PROBE_REPORT, PROBE_SWEEP
+    >>> with output_folder(scratch / "sweep", PROBE_SWEEP) as out:
+    ...     _ = mark_folder(out, PROBE_SWEEP, {"seeds": [41]})
+    >>> _ = (scratch / "sweep" / ".results.csv.x1.tmp").write_text("half")   # a killed write
+    >>> with output_folder(scratch / "sweep", PROBE_SWEEP):
+    ...     pass
+    >>> sorted(p.name for p in (scratch / "sweep").iterdir()), folder_kind(scratch / "sweep")
+    (['.affprobe.lock', 'run.json'], 'probe sweep')
+    >>> with output_folder(scratch / "sweep", PROBE_REPORT):
     ...     pass
     Traceback (most recent call last):
     ...
@@ -28,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -35,6 +46,7 @@ from typing import Any
 
 from affprobe.errors import CorruptFileError, FolderInUseError, FolderOwnershipError
 from affprobe.io import read_json, write_run_info
+from affprobe.kinds import check_kind, folder_kind_info
 
 RUN_FILE = "run.json"
 LOCK_FILE = ".affprobe.lock"
@@ -155,26 +167,43 @@ def output_folder(
     accept: Iterable[str] = (),
     lock: bool = True,
 ) -> Iterator[Path]:
-    """Open ``folder`` as the output of a ``kind`` command for the block.
+    """Open ``folder`` as the output of a ``kind`` command for the block (see the module).
 
-    Creates it, locks it (unless ``lock`` is False, e.g. on non-main ``torchrun`` ranks), checks
-    ownership (``accept`` names other kinds whose folders this command may write into) and
-    writability. Ownership is checked again under the lock, so two processes cannot both claim
-    an empty folder for different commands.
+    Creates it, locks it, checks ownership (``accept`` names other kinds whose folders this
+    command may write into) and writability, and removes a killed run's temporaries. Ownership
+    is checked again under the lock, so two processes cannot both claim an empty folder for
+    different commands. A folder this call created is removed if the block fails leaving
+    nothing but the lock, for the kinds whose :class:`~affprobe.kinds.FolderKind` says
+    ``remove_unused``. ``lock=False`` (non-main ``torchrun`` ranks, whose rank 0 holds the
+    lock) only checks: it neither removes temporaries nor the folder, which another process owns.
     """
+    remove_unused = folder_kind_info(kind).remove_unused
     folder = Path(folder).expanduser()
     check_ownership(folder, kind, accept)
+    created = not folder.exists()
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise OSError(err.errno, f"cannot create the output folder ({err.strerror})",
                       str(folder)) from None
-    with lock_folder(folder) if lock else contextlib.nullcontext(folder):
+    if not lock:
         check_ownership(folder, kind, accept)
         check_writable(folder)
         yield folder
+        return
+    try:
+        with lock_folder(folder):
+            check_ownership(folder, kind, accept)
+            check_writable(folder)
+            remove_temporaries(folder)
+            yield folder
+    except BaseException:
+        unused = folder.is_dir() and {p.name for p in folder.iterdir()} <= {LOCK_FILE}
+        if remove_unused and created and unused:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
 
 
 def mark_folder(folder: str | os.PathLike[str], kind: str, config: Any, **extra: Any) -> Path:
     """Write ``run.json`` recording ``kind``, ``config``, the versions and the command line."""
-    return write_run_info(folder, config, kind=kind, **extra)
+    return write_run_info(folder, config, kind=check_kind(kind), **extra)

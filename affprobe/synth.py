@@ -24,6 +24,7 @@ import numpy as np
 
 from affprobe.config import option
 from affprobe.io import cache_dir, commit, fsync_path, write_run_info
+from affprobe.kinds import SEGMENT_SYNTH
 from affprobe.synth_geometry import (
     Part,
     Pose,
@@ -321,7 +322,7 @@ def _render_into(root: Path, config: SynthConfig, progress: bool, tqdm) -> None:
     write_split_file(root, split)
     write_intrinsics(root, frame_intrinsics(config.height, config.width), config.height,
                      config.width)
-    write_run_info(root, config, kind="segment synth")
+    write_run_info(root, config, kind=SEGMENT_SYNTH)
 
 
 def default_image_root(progress: bool = False) -> Path:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from affprobe.images import read_depth, read_rgb
 from affprobe.io import atomic_path, sha256_file, write_json
 from affprobe.taxonomy import (
     AFFORDANCE_IDS,
@@ -203,8 +204,8 @@ class UMDDataset:
     # Readers: every one names the file it failed on.
 
     def read_rgb(self, frame: Frame) -> np.ndarray:
-        """RGB image, uint8 [H, W, 3]."""
-        return read_rgb(frame.rgb_path)
+        """RGB image, uint8 [H, W, 3], as stored (no EXIF turn)."""
+        return read_rgb(frame.rgb_path, exif=False)
 
     def read_depth(self, frame: Frame) -> np.ndarray:
         """Depth in metres, float32 [H, W]; 0 where the sensor gave no reading."""
@@ -300,39 +301,6 @@ def _read_intrinsics(root: Path) -> Intrinsics:
         return Intrinsics(*(float(data[k]) for k in ("fx", "fy", "cx", "cy")))
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"corrupt intrinsics file {path}: {err!r}") from None
-
-
-def _open_image(path: Path):
-    from PIL import Image, UnidentifiedImageError
-
-    if not path.is_file():
-        raise FileNotFoundError(f"missing file {path}")
-    try:
-        with Image.open(path) as image:
-            image.load()
-            return image.copy()
-    except (UnidentifiedImageError, OSError, SyntaxError) as err:
-        raise ValueError(f"corrupt image {path}: {err}") from None
-
-
-def read_rgb(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read an RGB image as uint8 [H, W, 3]."""
-    return np.asarray(_open_image(Path(path)).convert("RGB"), dtype=np.uint8)
-
-
-def read_depth(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read a uint16 millimetre depth PNG as float32 metres (0 = invalid)."""
-    path = Path(path)
-    image = _open_image(path)
-    if image.mode not in ("I;16", "I;16B", "I;16L", "I"):
-        raise ValueError(
-            f"depth file {path} has PIL mode {image.mode!r}; expected a 16-bit single-channel "
-            "PNG in millimetres"
-        )
-    mm = np.asarray(image).astype(np.int64)
-    if mm.ndim != 2 or mm.min(initial=0) < 0 or mm.max(initial=0) > 65535:
-        raise ValueError(f"depth file {path} does not hold uint16 millimetres")
-    return (mm.astype(np.float32) / np.float32(1000.0)).astype(np.float32)
 
 
 def read_label(path: str | os.PathLike[str]) -> np.ndarray:

@@ -6,9 +6,9 @@ Its flags are generated from :class:`probing.config.ExtractConfig`.
 from __future__ import annotations
 
 import argparse
-import os
 
 from affprobe.config import add_config_arguments, config_from_arguments
+from affprobe.distributed import is_main_process
 from probing.config import ExtractConfig
 
 
@@ -28,15 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(config: ExtractConfig) -> int:
-    from probing.extract import extract_store
+    from probing.extract import extract_store  # lazy: keeps `probe --help` fast
 
     store = extract_store(config, progress=True)
-    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 reports
-        return 0
-    manifest = store.manifest
-    shape = f"{len(store.index)} x {manifest['num_layers']} x {manifest['hidden_size']}"
-    print(
-        f"{store.path}: {', '.join(store.conditions)} ({shape}, {manifest['dtype']}, "
-        f"{manifest['pooling']} token) from {manifest['model']}"
-    )
+    if is_main_process():  # under torchrun, rank 0 reports
+        print(store.describe())
     return 0

@@ -30,11 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace, config: RouterConfig) -> int:
-    from probing.router import fit_router
+    from probing.router import fit_router  # lazy: keeps `probe --help` fast (torch)
 
-    router = fit_router(args.store, args.out, config)
-    why = router.details["layer_choice"]["rule"]
-    print(f"{router.path}: {router.probe} router of {router.model} at layer {router.layer} "
-          f"({why}); phrase-split accuracy {router.accuracy:.3f} (seed {router.seed}, "
-          f"{len(router.classes)} classes)")
+    print(fit_router(args.store, args.out, config).describe())
     return 0

@@ -78,7 +78,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _sweep(args: argparse.Namespace, config: SweepConfig) -> int:
-    from probing.layer_sweep import sweep
+    from probing.layer_sweep import sweep  # lazy: keeps `probe --help` fast
 
     result = sweep(args.store, args.out, config)
     print(f"wrote {len(result.results)} results to {result.out}")
@@ -86,21 +86,21 @@ def _sweep(args: argparse.Namespace, config: SweepConfig) -> int:
 
 
 def _report(args: argparse.Namespace, config: ReportConfig) -> int:
-    from probing.reports import report
+    from probing.reports import report  # lazy: keeps `probe --help` fast
 
     print(f"wrote {report(args.results, args.out, config)}")
     return 0
 
 
 def _run(config: RunConfig) -> int:
-    from probing.pipeline import run
+    from probing.pipeline import run  # lazy: keeps `probe --help` fast
 
     print(f"wrote {run(config.validate())}")
     return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from probing.pipeline import demo
+    from probing.pipeline import demo  # lazy: keeps `probe --help` fast
 
     start = time.perf_counter()
     path = demo(args.out)

@@ -1,8 +1,10 @@
 """The configs of the probing stages: the one source of every default and of every flag.
 
 :class:`ExtractConfig` is ``probe extract``, :class:`SweepConfig` (with :class:`LinearSettings`
-and :class:`MLPSettings`) is ``probe sweep``, :class:`ReportConfig` is ``probe report``, and
-:class:`RunConfig` composes the three for ``probe run``. Every field declares its flag
+and :class:`MLPSettings`, which live beside their solvers in :mod:`probing.probes.settings`) is
+``probe sweep``, :class:`ReportConfig` is ``probe report``, and :class:`RunConfig` composes the
+three for ``probe run``. The vocabulary they check against (``POOLS``, ``PROBES``) is
+:mod:`probing.vocab`'s. Every field declares its flag
 (``affprobe.config.option``); the commands generate their flags from these classes and build
 the configs back from the parsed flags. Each config is written to the ``run.json`` of what it
 made.
@@ -23,48 +25,18 @@ Example:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import nested, option, split_list
+from affprobe.config import nested, option
 from affprobe.device import check_device
-from probing.families import VISION_KINDS, default_conditions, default_pool
-from probing.models import DTYPES, REGISTRY
-from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition, condition_has_image
-from probing.transforms import CHOICES_TEXT, check_image_transform
+from probing.extract.config import ExtractConfig  # nested below; users import it from here
+from probing.flags import DEVICE_METAVAR, MODEL_METAVAR, argument_type, parse_device
+from probing.probes.settings import LinearSettings, MLPSettings  # nested below; users import here
+from probing.vocab import PROBES, at_least, check_probe
 from prompts.splits import SPLIT_KINDS
 
-POOLS: tuple[str, ...] = ("last", "mean")
-PROBES: tuple[str, ...] = ("linear", "mlp")
 LAYER_SPEC_HELP = "all, last, a list 0,15,28 or an inclusive range 10:20"
-_DEVICE_METAVAR = "auto|cpu|cuda[:N]"
-_MODEL_METAVAR = "NAME|PATH|HUB_ID"
-
-
-def _argument_error(parse):
-    """``parse`` with its ``ValueError`` turned into argparse's error (a usage line, exit 2)."""
-
-    def wrapped(text: str):
-        try:
-            return parse(text)
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-
-    wrapped.__name__ = parse.__name__
-    return wrapped
-
-
-def _conditions(text: str) -> tuple[str, ...]:
-    names = split_list(text)
-    if not names:
-        raise ValueError("expected at least one condition")
-    return tuple(check_condition(name) for name in names)
-
-
-parse_conditions = _argument_error(_conditions)
-parse_device = _argument_error(check_device)
-parse_image_transform = _argument_error(check_image_transform)
 
 
 def _layer_list(spec: str) -> list[int]:
@@ -117,162 +89,6 @@ def parse_layers(spec: str, num_states: int, what: str = "the store") -> list[in
     return sorted(set(layers))
 
 
-def _at_least(name: str, value: float | None, low: float, *, strict: bool = False) -> None:
-    if value is None:
-        return
-    if value < low or (strict and value == low):
-        relation = ">" if strict else ">="
-        raise ValueError(f"{name} must be {relation} {low}, got {value}")
-
-
-@dataclass
-class ExtractConfig:
-    """What ``probe extract`` does; written to the store's ``run.json``."""
-
-    model: str = option(
-        "tiny", required=True, metavar=_MODEL_METAVAR,
-        help=f"registry name ({', '.join(REGISTRY)}), a checkpoint folder, or owner/name",
-    )
-    checkpoint: str | None = option(
-        None, metavar="PATH", help="read the model from this local folder"
-    )
-    out: str | None = option(
-        None, required=True, metavar="DIR",
-        help="the store folder (created; a compatible partial run in it is resumed)",
-    )
-    conditions: tuple[str, ...] | None = option(
-        None, parse=parse_conditions, metavar="LIST",
-        help=f"comma-separated, of {', '.join(CONDITIONS + OPTIONAL_CONDITIONS)} (default: "
-        f"{','.join(CONDITIONS)}; instruction_only for a text-only model)",
-    )
-    images: str | None = option(
-        None, metavar="DIR", help="a UMD-layout folder (default: the embedded synthetic set)"
-    )
-    per_category: int = option(4, metavar="N", help="images picked per category")
-    image_transform: str | None = option(
-        None, parse=parse_image_transform, metavar="NAME",
-        help=f"resize each image before the processor sees it: {CHOICES_TEXT} "
-        "(probing.transforms); default: the model's own (psi0: psi0-he; qwen3-vl-2b: native)",
-    )
-    dtype: str = option(
-        "auto", choices=DTYPES,
-        help="model dtype; auto: float32 on CPU, the checkpoint's own dtype on CUDA",
-    )
-    device: str = option(
-        "auto", parse=parse_device, metavar=_DEVICE_METAVAR,
-        help="auto: CUDA when torch sees a GPU (cuda:LOCAL_RANK under torchrun), else CPU",
-    )
-    batch_size: int = option(8, metavar="N", help="inputs per forward pass")
-    pool: str | None = option(
-        None, choices=POOLS,
-        help="last: the last prompt token (the paper's); mean: the mean over the prompt's tokens "
-        "(default: last; mean for a text encoder such as minilm)",
-    )
-    resume: bool = option(
-        True, help="continue a compatible partial run in the store folder; --no-resume starts over"
-    )
-    allow_download: bool = option(False, help="fetch missing checkpoints from the Hugging Face hub")
-    allow_pickle: bool = option(
-        False, help="accept a folder holding only pickled (.bin) weights; only for trusted ones"
-    )
-    trust_remote_code: bool = option(
-        False, help="run model and processor code shipped in the checkpoint folder (a model "
-        "type transformers does not know); only for trusted ones",
-    )
-    threads: int | None = option(
-        None, metavar="N",
-        help="torch CPU threads (default: one on CPU for hidden size < 512, else torch's)",
-    )
-
-    def __post_init__(self) -> None:
-        if self.conditions is not None:
-            self.conditions = tuple(self.conditions)
-
-    def validate(self) -> ExtractConfig:
-        """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
-        if not self.model:
-            raise ValueError("no model given")
-        if not self.out:
-            raise ValueError("no store folder given (out)")
-        if self.conditions is not None and not self.conditions:
-            raise ValueError("no conditions given")
-        for condition in self.conditions or ():
-            check_condition(condition)
-        if self.dtype not in DTYPES:
-            raise ValueError(f"unknown dtype {self.dtype!r}; expected one of {', '.join(DTYPES)}")
-        check_device(self.device)
-        if self.image_transform is not None:
-            check_image_transform(self.image_transform)
-        if self.pool is not None and self.pool not in POOLS:
-            raise ValueError(f"unknown pool {self.pool!r}; expected one of {', '.join(POOLS)}")
-        _at_least("per_category", self.per_category, 1)
-        _at_least("batch_size", self.batch_size, 1)
-        _at_least("threads", self.threads, 1)
-        return self
-
-    def for_kind(self, kind: str) -> ExtractConfig:
-        """This config with the model's defaults filled in (:mod:`probing.families`: the
-        conditions and pooling of a model of ``kind``); ``ValueError`` when a text-only model is
-        asked for a condition showing an image."""
-        conditions = self.conditions or default_conditions(kind)
-        bad = [c for c in conditions if condition_has_image(c)]
-        if kind not in VISION_KINDS and bad:
-            raise ValueError(
-                f"model {self.model!r} is text-only ({kind}): it runs instruction_only, not "
-                f"{', '.join(bad)}; pass --conditions instruction_only"
-            )
-        return dataclasses.replace(self, conditions=tuple(conditions),
-                                   pool=self.pool or default_pool(kind))
-
-
-@dataclass
-class LinearSettings:
-    """The linear probe's fixed hyper-parameters (``LogisticRegression``'s meaning of C)."""
-
-    C: float = option(
-        1.0, flag="c", metavar="C", help="inverse L2 strength, as LogisticRegression's C"
-    )
-    tol: float = option(
-        1e-4, metavar="TOL", help="a problem stops when its max |gradient| is below this"
-    )
-    max_iter: int = option(1000, metavar="N", help="L-BFGS iterations at most (per phase)")
-    bf16_warmup: bool | None = option(
-        None,
-        help="solve first with bfloat16 products, then polish in float32 (same optimum); "
-        "default: where bfloat16 is fast (probing.probes.bf16_is_fast)",
-    )
-
-    def validate(self) -> None:
-        _at_least("linear C", self.C, 0, strict=True)
-        _at_least("linear tol", self.tol, 0, strict=True)
-        _at_least("linear max_iter", self.max_iter, 1)
-
-
-@dataclass
-class MLPSettings:
-    """The MLP probe's fixed hyper-parameters (``MLPClassifier``'s defaults)."""
-
-    hidden: int = option(512, metavar="N", help="hidden ReLU units")
-    alpha: float = option(1e-4, metavar="ALPHA", help="L2 penalty, as MLPClassifier's alpha")
-    lr: float = option(1e-3, metavar="LR", help="Adam's learning rate")
-    batch_size: int = option(200, metavar="N", help="training rows per Adam step")
-    max_epochs: int = option(200, metavar="N", help="epochs at most")
-    tol: float = option(
-        1e-4, metavar="TOL", help="an epoch counts as an improvement when the loss drops by this"
-    )
-    n_iter_no_change: int = option(
-        10, flag="patience", metavar="N",
-        help="stop after more epochs than this without improvement",
-    )
-
-    def validate(self) -> None:
-        for name in ("hidden", "batch_size", "max_epochs", "n_iter_no_change"):
-            _at_least(f"mlp {name}", getattr(self, name), 1)
-        _at_least("mlp alpha", self.alpha, 0)
-        _at_least("mlp lr", self.lr, 0, strict=True)
-        _at_least("mlp tol", self.tol, 0)
-
-
 @dataclass
 class SweepConfig:
     """What a sweep runs; written to ``run.json`` next to its results.
@@ -315,7 +131,7 @@ class SweepConfig:
         False, help="also fit the control task (a random label per instruction), report selectivity"
     )
     device: str = option(
-        "cpu", parse=parse_device, metavar=_DEVICE_METAVAR, help="where the probes are fitted"
+        "cpu", parse=parse_device, metavar=DEVICE_METAVAR, help="where the probes are fitted"
     )
     threads: int | None = option(
         None, metavar="N",
@@ -347,10 +163,10 @@ class SweepConfig:
             )
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {list(self.seeds)}")
-        _at_least("permutations", self.permutations, 0)
-        _at_least("bootstrap", self.bootstrap, 0)
+        at_least("permutations", self.permutations, 0)
+        at_least("bootstrap", self.bootstrap, 0)
         check_device(self.device)
-        _at_least("threads", self.threads, 1)
+        at_least("threads", self.threads, 1)
         self.linear.validate()
         self.mlp.validate()
         return self
@@ -372,8 +188,7 @@ class ReportConfig:
     )
 
     def validate(self) -> ReportConfig:
-        if self.probe not in PROBES:
-            raise ValueError(f"unknown probe {self.probe!r}; expected one of {', '.join(PROBES)}")
+        check_probe(self.probe)
         return self
 
 
@@ -399,9 +214,9 @@ class RunConfig:
         report: the report settings (``run`` sets its ``control``).
     """
 
-    model: str = option("tiny", required=True, metavar=_MODEL_METAVAR, help="the model probed")
+    model: str = option("tiny", required=True, metavar=MODEL_METAVAR, help="the model probed")
     control: str | None = option(
-        None, metavar=_MODEL_METAVAR, help="the control model sharing its backbone"
+        None, metavar=MODEL_METAVAR, help="the control model sharing its backbone"
     )
     out: str | None = option(
         None, required=True, metavar="DIR", help="output folder: stores/, sweep/ and the report"
@@ -411,7 +226,7 @@ class RunConfig:
         None, metavar="PATH", help="read --control from this folder"
     )
     text_baseline: str | None = option(
-        None, metavar=_MODEL_METAVAR,
+        None, metavar=MODEL_METAVAR,
         help="a text-only model (e.g. minilm, a sentence encoder) probed on instruction_only "
         "with mean pooling: the report's text-only row",
     )
@@ -474,7 +289,7 @@ class RouterConfig:
         device: where the probe is fitted.
     """
 
-    layer: str = option("best", required=True, parse=_argument_error(check_router_layer),
+    layer: str = option("best", required=True, parse=argument_type(check_router_layer),
                         metavar="N|best",
                         help="the hidden_states index the router reads, or best: the sweep's "
                         "layer of highest mean full-condition accuracy (needs --sweep)")
@@ -485,7 +300,7 @@ class RouterConfig:
         None, metavar="DIR",
         help="with --layer best: the store's sweep folder, or a probe run folder holding one",
     )
-    device: str = option("cpu", parse=parse_device, metavar=_DEVICE_METAVAR,
+    device: str = option("cpu", parse=parse_device, metavar=DEVICE_METAVAR,
                          help="where the probe is fitted")
     linear: LinearSettings = nested(LinearSettings)
     mlp: MLPSettings = nested(MLPSettings)
@@ -501,8 +316,7 @@ class RouterConfig:
     def validate(self) -> RouterConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
         check_router_layer(self.layer)
-        if self.probe not in PROBES:
-            raise ValueError(f"unknown probe {self.probe!r}; expected one of {', '.join(PROBES)}")
+        check_probe(self.probe)
         if self.layer == "best" and not self.sweep:
             raise ValueError("layer best reads a sweep: pass --sweep DIR (the store's sweep "
                              "folder, or a probe run folder)")

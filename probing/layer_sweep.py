@@ -27,15 +27,19 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.io import run_info
-from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
+from affprobe.kinds import PROBE_SWEEP
+from affprobe.runfolder import mark_folder, output_folder
 from probing.config import SweepConfig, parse_layers
+from probing.probes.linear import fit_linear_stack
+from probing.probes.mlp import fit_mlp_stack
+from probing.probes.standardize import NonFiniteStates
 from probing.results import (
     DELTA_CONDITIONS,
     RESULT_COLUMNS,
-    SWEEP_KIND,
     SweepResult,
     as_written,
     delta_frame,
@@ -45,7 +49,7 @@ from probing.results import (
 from probing.samples import ordered_conditions
 from probing.stats import control_labels, macro_f1, majority_chance
 from probing.store import SAMPLE_SET_KEYS, Store, memmap_states, open_store
-from prompts.splits import SPLIT_KINDS
+from prompts.splits import SPLIT_KINDS, split_samples
 
 
 def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
@@ -104,8 +108,6 @@ def _load_layers(store: Store, condition: str, layers: Sequence[int]):
     NaN and inf are refused by the fits (``probing.probes.NonFiniteStates``, turned into a
     message naming the file, layer and sample by ``_bad_states``), in the pass they make anyway.
     """
-    import torch
-
     states = memmap_states(_states_file(store, condition), mode="c")
     if states.shape[0] != len(store.index):
         raise ValueError(
@@ -135,8 +137,6 @@ def _bad_states(store: Store, condition: str, layer: int) -> ValueError:
 def _refusing_bad_states(store: Store, condition: str, layers: Sequence[int]) -> Iterator[None]:
     """Turn a fit's ``NonFiniteStates`` into ``_bad_states``'s error (``layers``: the layer
     ids of the states being fitted)."""
-    from probing.probes import NonFiniteStates
-
     try:
         yield
     except NonFiniteStates as error:
@@ -150,8 +150,6 @@ def make_splits(
 
     Raises ``ValueError`` if a seed's split leaves a class without training or any test samples.
     """
-    from prompts.splits import split_samples
-
     if kind not in SPLIT_KINDS:
         raise ValueError(f"unknown split {kind!r}; expected one of {', '.join(SPLIT_KINDS)}")
     labels = index["affordance_id"].to_numpy()
@@ -197,20 +195,16 @@ class Task:
 def _fit_predict(probe: str, X, y, task: Task, layers, config: SweepConfig, on_epoch=None):
     """Predictions ``[L, S, N]`` (numpy) of one probe kind for all layers and seeds, and the
     iterations (L-BFGS steps or epochs) each problem ran, ``[L, S]``."""
-    import torch
-
-    from probing.probes import fit_linear_stack, fit_mlp_stack
-
     device = resolve_device(config.device)
     X = X.to(device)
     y = torch.as_tensor(y).to(device)
     train = torch.as_tensor(task.train).to(device)
     n_classes = len(task.classes)
     if probe == "linear":
-        stack = fit_linear_stack(X, y, train, n_classes, **asdict(config.linear))
+        stack = fit_linear_stack(X, y, train, n_classes, config.linear)
     else:
-        stack = fit_mlp_stack(X, y, train, n_classes, seeds=config.seeds, layer_ids=layers,
-                              on_epoch=on_epoch, **asdict(config.mlp))
+        stack = fit_mlp_stack(X, y, train, n_classes, config.mlp, seeds=config.seeds,
+                              layer_ids=layers, on_epoch=on_epoch)
     logits = stack.logits if probe == "linear" else stack.decision_function(X)
     return logits.argmax(-1).cpu().numpy(), stack.n_iter.cpu().numpy()
 
@@ -275,7 +269,7 @@ def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: 
                 iterations: dict):
     return run_info(
         asdict(config),
-        kind=SWEEP_KIND,
+        kind=PROBE_SWEEP,
         stores=[
             {
                 "model": s.model,
@@ -314,8 +308,7 @@ def sweep(
     config = (config or SweepConfig()).validate()
     if out is None:
         return _sweep(stores, None, config, progress)
-    with output_folder(out, SWEEP_KIND) as folder:
-        remove_temporaries(folder)
+    with output_folder(out, PROBE_SWEEP) as folder:
         return _sweep(stores, folder, config, progress)
 
 
@@ -327,7 +320,7 @@ def _sweep(stores: Sequence[str | os.PathLike[str] | Store], out: Path | None,
     task = Task.build(stores[0].index, config)
     plan = _plan(stores, config)
     if out is not None:  # the folder is a sweep's from the start; its tables are recorded last
-        mark_folder(out, SWEEP_KIND, asdict(config), swept=_swept(plan))
+        mark_folder(out, PROBE_SWEEP, asdict(config), swept=_swept(plan))
 
     rows = []
     correct: dict[tuple[str, str], dict[str, np.ndarray]] = {}

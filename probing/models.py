@@ -27,15 +27,15 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from affprobe.checkpoints import CheckpointNotFoundError, resolve_checkpoint
-from affprobe.device import resolve_device
+from affprobe.device import check_dtype, resolve_device
 from affprobe.errors import CorruptFileError
 from affprobe.io import read_json, sha256_json
 from probing.families import AUTO_CLASSES, ENGINES, VISION_KINDS, model_kind
+from probing.tiny_model import ensure_tiny_model
 
 #: The ``source`` prefix of a registry model shipped in a Python package (its folder is
 #: ``<package>.get_model_path()``).
 PACKAGE_SOURCE = "package:"
-DTYPES: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
 _PICKLED_SUFFIXES = (".bin", ".pt", ".pth")
 _PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
 _TOKENIZER_FILES = ("tokenizer_config.json", "tokenizer.json")
@@ -190,8 +190,6 @@ def resolve_model(
             path = resolve_checkpoint(root, what=f"model {spec.name!r}")
             return ResolvedModel(spec.name, path, spec)
         if spec.source == "builtin":
-            from probing.tiny_model import ensure_tiny_model
-
             return ResolvedModel(spec.name, ensure_tiny_model(spec.name), spec)
         if spec.source.startswith(PACKAGE_SOURCE):
             return ResolvedModel(spec.name, _package_folder(spec), spec)
@@ -337,8 +335,7 @@ def resolve_dtype(dtype: str, device: Any, config: Any) -> Any:
     """``auto``: float32 on CPU, the checkpoint's own dtype on CUDA (bfloat16 for Qwen3-VL-2B)."""
     import torch
 
-    if dtype not in DTYPES:
-        raise ValueError(f"unknown dtype {dtype!r}; expected one of {', '.join(DTYPES)}")
+    check_dtype(dtype)
     if dtype != "auto":
         return getattr(torch, dtype)
     if device.type == "cpu":
@@ -441,8 +438,7 @@ def load_model(
     """
     import transformers
 
-    if dtype not in DTYPES:
-        raise ValueError(f"unknown dtype {dtype!r}; expected one of {', '.join(DTYPES)}")
+    check_dtype(dtype)
     torch_device = resolve_device(device, local_rank)
     if not isinstance(model, ResolvedModel):
         model = resolve_model(model, checkpoint, allow_download)

@@ -37,13 +37,15 @@ from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
-from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
+from affprobe.distributed import is_main_process
+from affprobe.kinds import PROBE_RUN  # also the kind of a `probe demo` folder
+from affprobe.runfolder import mark_folder, output_folder
 from probing.config import ExtractConfig, ReportConfig, RunConfig, SweepConfig, parse_layers
+from probing.extract import extract_store
+from probing.layer_sweep import sweep
 from probing.models import ResolvedModel, check_checkpoint, num_hidden_states, resolve_model
+from probing.reports import check_report_source, write_report
 from probing.transforms import resolve_image_transform
-
-#: The ``run.json`` kind of a ``probe run`` (and ``probe demo``) folder.
-RUN_KIND = "probe run"
 
 DEMO_NOTE = (
     "Demo on two small *random* Qwen3-VL models (`tiny`, with `tiny-control` as its control) "
@@ -101,10 +103,6 @@ def run(config: RunConfig, *, progress: bool = True) -> Path:
     Extraction resumes compatible partial stores, so an interrupted run continues. Returns the
     path of ``REPORT.md``.
     """
-    from probing.extract import extract_store
-    from probing.layer_sweep import sweep
-    from probing.reports import check_report_source, write_report
-
     config.validate()
     resolved = []
     for model, checkpoint in config.models():
@@ -114,11 +112,10 @@ def run(config: RunConfig, *, progress: bool = True) -> Path:
         _check_layers(config.sweep, found)
         resolved.append(found)
     report = dataclasses.replace(config.report, control=config.control)
-    main = int(os.environ.get("RANK", "0")) == 0  # under torchrun, rank 0 owns the folder
-    with output_folder(config.out, RUN_KIND, lock=main) as out:
+    main = is_main_process()  # under torchrun, rank 0 owns the folder
+    with output_folder(config.out, PROBE_RUN, lock=main) as out:
         if main:
-            remove_temporaries(out)
-            mark_folder(out, RUN_KIND, report, results=[str(out / "sweep")],
+            mark_folder(out, PROBE_RUN, report, results=[str(out / "sweep")],
                         pipeline=asdict(config))
         stores = [
             extract_store(extract, resolved=found, progress=progress)

@@ -46,6 +46,7 @@ import pandas as pd
 
 from affprobe.figures import save_figure
 from affprobe.io import write_text
+from affprobe.kinds import PROBE_REPORT
 from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
 from probing.config import ReportConfig
@@ -54,8 +55,6 @@ from probing.results import SweepResult, check_complete, load_sweep, text_only_m
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS
 
 DELTA_LABEL = "Delta (full - instruction_only)"
-#: The ``run.json`` kind of a report folder: the command that makes it.
-REPORT_KIND = "probe report"
 
 
 def _pct(mean: float, std: float | None = None) -> str:
@@ -385,9 +384,9 @@ def report(
     config = (config or ReportConfig()).validate()
     tables = load_sweep(source)
     check_report_source(tables, config)
-    with output_folder(out, REPORT_KIND) as folder:
+    with output_folder(out, PROBE_REPORT) as folder:
         folders = [None if f is None else str(f) for f in tables.folders]
-        mark_folder(folder, REPORT_KIND, config, results=folders, **provenance)
+        mark_folder(folder, PROBE_REPORT, config, results=folders, **provenance)
         return write_report(tables, folder, config)
 
 

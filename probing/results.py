@@ -44,6 +44,7 @@ import pandas as pd
 
 from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
+from affprobe.kinds import PROBE_SWEEP
 from affprobe.runfolder import RUN_FILE
 from probing.stats import mean_std, paired_bootstrap_ci, paired_permutation_pvalue
 from probing.store import SAMPLE_SET_KEYS, check_record, data_record
@@ -53,8 +54,6 @@ RESULT_COLUMNS: tuple[str, ...] = (
 )
 DELTA_CONDITIONS: tuple[str, str] = ("full", "instruction_only")
 TABLES: tuple[str, ...] = ("results", "summary", "delta")
-#: The ``run.json`` kind of a sweep folder: the command that makes it.
-SWEEP_KIND = "probe sweep"
 #: What a sweep's run record must hold for a report: key -> type.
 _RECORD = {"config": dict, "stores": list, "swept": list, "tables": dict}
 
@@ -179,7 +178,7 @@ def _rerun(folder: Path) -> str:
 def _check_run_record(run: Any, file: Path) -> None:
     """A sweep's run record has what a report reads, or one error names what it lacks."""
     folder = file.parent
-    if not isinstance(run, dict) or run.get("kind") != SWEEP_KIND:
+    if not isinstance(run, dict) or run.get("kind") != PROBE_SWEEP:
         owner = run.get("kind") if isinstance(run, dict) else None
         made = f"was made by `{owner}`" if owner else "was not made by `probe sweep`"
         raise ValueError(f"{folder} is not a sweep folder: its {RUN_FILE} {made}; pass a folder "

@@ -40,26 +40,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.errors import AffprobeError, CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
-from affprobe.runfolder import (
-    folder_kind,
-    mark_folder,
-    output_folder,
-    remove_temporaries,
-)
+from affprobe.kinds import PROBE_ROUTER, PROBE_SWEEP
+from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from affprobe.taxonomy import ID_TO_AFFORDANCE
-from probing.config import POOLS, PROBES, RouterConfig
+from affprobe.weights import load_safetensors
+from probing.config import RouterConfig
 from probing.extract.query import Query, query_states
-from probing.results import SWEEP_KIND
+from probing.layer_sweep import make_splits
+from probing.probes.linear import fit_linear_stack
+from probing.probes.mlp import fit_mlp_stack
+from probing.results import load_sweep
 from probing.store import Store, check_record, file_record, memmap_states, open_store
+from probing.vocab import POOLS, PROBES
 
-__all__ = ["ROUTER_KIND", "ModelMismatchError", "Router", "fit_router", "load_router",
-           "query_states", "save_router", "select_layer"]
+__all__ = ["ModelMismatchError", "Router", "fit_router", "load_router", "query_states",
+           "save_router", "select_layer"]
 
-#: The ``run.json`` kind of a router folder: the command that makes it.
-ROUTER_KIND = "probe router"
 ROUTER_FILE = "router.json"
 WEIGHTS_FILE = "weights.safetensors"
 FORMAT_VERSION = 1
@@ -215,9 +216,17 @@ class Router:
         """Class probabilities ``[N, K]`` of ``(image, instruction)`` queries: the VLA checked
         (:meth:`check_model`), run to the router's layer (:func:`query_states`), the probe."""
         self.check_model(loaded)
-        states = query_states(loaded, queries, self.layer, self.pooling, self.image_transform,
-                              batch_size)
+        states = query_states(loaded, queries, self.layer, self.pooling,
+                              image_transform=self.image_transform, batch_size=batch_size)
         return self.predict_proba(states)
+
+    def describe(self) -> str:
+        """One line: the folder, the probe, the VLA and layer (and why that layer), and the
+        phrase-split accuracy (what ``probe router`` prints)."""
+        why = self.details.get("layer_choice", {}).get("rule", "given")
+        return (f"{self.path}: {self.probe} router of {self.model} at layer {self.layer} "
+                f"({why}); phrase-split accuracy {self.accuracy:.3f} (seed {self.seed}, "
+                f"{len(self.classes)} classes)")
 
     def tensors(self) -> dict[str, np.ndarray]:
         """What ``weights.safetensors`` holds."""
@@ -252,9 +261,8 @@ def _write(router: Router, folder: Path) -> Path:
 
 def save_router(router: Router, out: str | os.PathLike[str]) -> Path:
     """Write a router built in memory (e.g. with weights set by hand) as a router folder."""
-    with output_folder(out, ROUTER_KIND) as folder:
-        remove_temporaries(folder)
-        mark_folder(folder, ROUTER_KIND, {"source": "save_router: a router built in memory"},
+    with output_folder(out, PROBE_ROUTER) as folder:
+        mark_folder(folder, PROBE_ROUTER, {"source": "save_router: a router built in memory"},
                     model=router.model)
         return _write(router, folder)
 
@@ -262,14 +270,11 @@ def save_router(router: Router, out: str | os.PathLike[str]) -> Path:
 def load_router(folder: str | os.PathLike[str]) -> Router:
     """Read a router folder; its weights must match the size and SHA-256 ``router.json``
     records. Errors name the file and what to do."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
-
     folder = Path(folder)
     file = folder / ROUTER_FILE
     if not file.is_file():
         kind = folder_kind(folder) if folder.is_dir() else None
-        made = f" (it was made by `{kind}`)" if kind and kind != ROUTER_KIND else ""
+        made = f" (it was made by `{kind}`)" if kind and kind != PROBE_ROUTER else ""
         raise FileNotFoundError(f"{file} is missing: {folder} is not a router folder{made}; "
                                 "make one with probe router")
     record = read_json(file, fix=_REFIT)
@@ -283,11 +288,7 @@ def load_router(folder: str | os.PathLike[str]) -> Router:
     if not weights.is_file():
         raise FileNotFoundError(f"{weights} is missing; {_REFIT}")
     check_record(weights, file_record(weights), expected, file, _REFIT)
-    try:
-        tensors = load_file(str(weights))
-    except SafetensorError as err:
-        raise CorruptFileError(f"{weights}: not a readable safetensors file ({err}); "
-                               f"{_REFIT}") from None
+    tensors = load_safetensors(weights, fix=_REFIT, framework="numpy")
     known = {*names, "format", "hidden_size", "standardised", "tensors", "files"}
     return Router(
         **{k: record[k] for k in names},
@@ -306,10 +307,8 @@ def select_layer(sweep: str | os.PathLike[str], store: Store, probe: str) -> dic
     """The layer of highest mean full-condition accuracy of ``probe`` for the store's model in a
     sweep folder (or the ``sweep/`` of a ``probe run`` folder), ties to the lower layer; returns
     the choice with why (``layer``, ``rule``, ``sweep``, ``seeds``, ``accuracy_by_layer``)."""
-    from probing.results import load_sweep
-
     folder = Path(sweep)
-    if folder_kind(folder) != SWEEP_KIND and (folder / "sweep").is_dir():
+    if folder_kind(folder) != PROBE_SWEEP and (folder / "sweep").is_dir():
         folder = folder / "sweep"
     result = load_sweep(folder)
     run = result.runs[0]
@@ -358,6 +357,24 @@ def _store_entries(store: Store) -> dict[str, Any]:
     return entries
 
 
+@dataclass
+class _RouterFit:
+    """What the steps of one router fit share: the settings, the store and what it gives (its
+    manifest entries, the layer and how it was chosen, the labels and the phrase split)."""
+
+    config: RouterConfig
+    store: Store
+    entries: dict[str, Any]
+    layer: int
+    num_states: int
+    choice: dict[str, Any] | None
+    classes: np.ndarray  # the affordance ids, sorted; label k means classes[k]
+    ids: np.ndarray  # [N] affordance ids
+    y: np.ndarray  # [N] labels 0..K-1
+    train: np.ndarray  # [1, N] bool
+    test: np.ndarray  # [1, N] bool
+
+
 def fit_router(
     store: str | os.PathLike[str] | Store,
     out: str | os.PathLike[str],
@@ -368,17 +385,22 @@ def fit_router(
 
     The store's files are verified (sizes and SHA-256) before anything is fitted.
     """
-    import torch
-
-    from affprobe.device import default_threads, resolve_device, torch_threads
-    from probing.layer_sweep import make_splits
-    from probing.probes import fit_linear_stack, fit_mlp_stack
-
     config = (config or RouterConfig()).validate()
-    store = store if isinstance(store, Store) else open_store(store)
+    fit = _plan_fit(store if isinstance(store, Store) else open_store(store), config)
+    store, layer = fit.store, fit.layer
+    with output_folder(out, PROBE_ROUTER) as folder:
+        mark_folder(folder, PROBE_ROUTER, asdict(config), store=str(store.path), layer=layer)
+        X = _layer_states(fit)
+        router = _fit_probe(fit, X)
+        _score(router, fit, X)
+        _write(router, folder)
+        return router
+
+
+def _plan_fit(store: Store, config: RouterConfig) -> _RouterFit:
+    """The layer (given, or the sweep's best), the labels and the split, before any folder."""
     entries = _store_entries(store)
-    states_file = store.states_file("full")
-    num_states = int(memmap_states(states_file).shape[1])
+    num_states = int(memmap_states(store.states_file("full")).shape[1])
     choice = None
     layer = config.fixed_layer
     if layer is None:
@@ -391,56 +413,70 @@ def fit_router(
     classes = np.unique(ids)
     y = np.searchsorted(classes, ids)
     train, test = make_splits(store.index, [config.seed], "phrase", classes)
-    with output_folder(out, ROUTER_KIND) as folder:
-        remove_temporaries(folder)
-        mark_folder(folder, ROUTER_KIND, asdict(config), store=str(store.path), layer=layer)
-        store.verify(["full"])
-        X = np.array(memmap_states(states_file)[:, layer], dtype=np.float32)
-        if not np.isfinite(X).all():
-            raise ValueError(f"{states_file} has NaN or infinite states at layer {layer}; "
-                             "re-extract this store")
-        device = resolve_device(config.device)
-        with torch_threads(default_threads(device, X.shape[1], few_cores=True)):
-            Xt = torch.from_numpy(X)[None].to(device)
-            yt, tt = torch.from_numpy(y).to(device), torch.from_numpy(train).to(device)
-            if config.probe == "linear":
-                settings = asdict(config.linear)
-                stack = fit_linear_stack(Xt, yt, tt, len(classes), **settings)
-                weights = {"coef": stack.coef, "intercept": stack.intercept}
-            else:
-                settings = asdict(config.mlp)
-                stack = fit_mlp_stack(Xt, yt, tt, len(classes), seeds=[config.seed],
-                                      layer_ids=[layer], **settings)
-                weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
-        numpy = {k: v[0, 0].cpu().numpy() for k, v in weights.items()}
-        router = Router(
-            classes=tuple(ID_TO_AFFORDANCE[int(c)] for c in classes),
-            class_ids=tuple(int(c) for c in classes),
-            layer=layer,
-            pooling=entries["pooling"],
-            image_transform=entries["image_transform"],
-            model=entries["model"],
-            config_hash=entries["config_hash"],
-            weights_fingerprint=entries["weights_fingerprint"],
-            probe=config.probe,
-            accuracy=0.0,
-            seed=config.seed,
-            weights=numpy,
-            mean=stack.mean[0, 0].cpu().numpy(),
-            scale=stack.scale[0, 0].cpu().numpy(),
-            settings=settings,
-        )
-        router.accuracy = float(np.mean(router.predict(X[test[0]]) == ids[test[0]]))
-        router.details = {
-            "condition": "full",
-            "split": {"kind": "phrase", "seed": config.seed, "n_train": int(train[0].sum()),
-                      "n_test": int(test[0].sum())},
-            "store": {"path": str(store.path.resolve()), "num_layers": num_states,
-                      **{k: store.manifest.get(k) for k in ("prompt_set_hash", "image_set_hash")}},
-            "layer_choice": choice or {"layer": layer, "rule": "given (--layer)"},
-        }
-        if choice and config.seed in choice["seeds"]:
-            choice["note"] = (f"the layer was chosen on the sweep's test accuracy, whose seeds "
-                              f"include {config.seed}: this accuracy was seen in the choice")
-        _write(router, folder)
-        return router
+    return _RouterFit(config, store, entries, layer, num_states, choice, classes, ids, y, train,
+                      test)
+
+
+def _layer_states(fit: _RouterFit) -> np.ndarray:
+    """The ``full`` states ``[N, d]`` at the router's layer, the store's files verified first."""
+    fit.store.verify(["full"])
+    states_file = fit.store.states_file("full")
+    X = np.array(memmap_states(states_file)[:, fit.layer], dtype=np.float32)
+    if not np.isfinite(X).all():
+        raise ValueError(f"{states_file} has NaN or infinite states at layer {fit.layer}; "
+                         "re-extract this store")
+    return X
+
+
+def _fit_probe(fit: _RouterFit, X: np.ndarray) -> Router:
+    """The probe fitted on the seed's training rows, as a router (not yet scored)."""
+    config = fit.config
+    device = resolve_device(config.device)
+    with torch_threads(default_threads(device, X.shape[1], few_cores=True)):
+        Xt = torch.from_numpy(X)[None].to(device)
+        yt, tt = torch.from_numpy(fit.y).to(device), torch.from_numpy(fit.train).to(device)
+        n_classes = len(fit.classes)
+        if config.probe == "linear":
+            settings = asdict(config.linear)
+            stack = fit_linear_stack(Xt, yt, tt, n_classes, config.linear)
+            weights = {"coef": stack.coef, "intercept": stack.intercept}
+        else:
+            settings = asdict(config.mlp)
+            stack = fit_mlp_stack(Xt, yt, tt, n_classes, config.mlp, seeds=[config.seed],
+                                  layer_ids=[fit.layer])
+            weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
+    entries = fit.entries
+    return Router(
+        classes=tuple(ID_TO_AFFORDANCE[int(c)] for c in fit.classes),
+        class_ids=tuple(int(c) for c in fit.classes),
+        layer=fit.layer,
+        pooling=entries["pooling"],
+        image_transform=entries["image_transform"],
+        model=entries["model"],
+        config_hash=entries["config_hash"],
+        weights_fingerprint=entries["weights_fingerprint"],
+        probe=config.probe,
+        accuracy=0.0,
+        seed=config.seed,
+        weights={k: v[0, 0].cpu().numpy() for k, v in weights.items()},
+        mean=stack.mean[0, 0].cpu().numpy(),
+        scale=stack.scale[0, 0].cpu().numpy(),
+        settings=settings,
+    )
+
+
+def _score(router: Router, fit: _RouterFit, X: np.ndarray) -> None:
+    """The router's accuracy on the held-out phrasings, and what else ``router.json`` records."""
+    config, store, choice, test = fit.config, fit.store, fit.choice, fit.test
+    router.accuracy = float(np.mean(router.predict(X[test[0]]) == fit.ids[test[0]]))
+    router.details = {
+        "condition": "full",
+        "split": {"kind": "phrase", "seed": config.seed, "n_train": int(fit.train[0].sum()),
+                  "n_test": int(test[0].sum())},
+        "store": {"path": str(store.path.resolve()), "num_layers": fit.num_states,
+                  **{k: store.manifest.get(k) for k in ("prompt_set_hash", "image_set_hash")}},
+        "layer_choice": choice or {"layer": fit.layer, "rule": "given (--layer)"},
+    }
+    if choice and config.seed in choice["seeds"]:
+        choice["note"] = (f"the layer was chosen on the sweep's test accuracy, whose seeds "
+                          f"include {config.seed}: this accuracy was seen in the choice")

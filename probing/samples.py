@@ -33,7 +33,10 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
+from affprobe.synth import default_image_root
 from affprobe.taxonomy import AFFORDANCES, CATEGORY_AFFORDANCES
+from affprobe.umd import pick_images
+from prompts import load_instructions
 
 #: The paper's input conditions (Sec. 3.2), extracted by default.
 CONDITIONS: tuple[str, ...] = ("full", "instruction_only", "image_only")
@@ -62,6 +65,29 @@ class InputKey(NamedTuple):
 
     image: str
     instruction: str
+
+    @property
+    def condition(self) -> str:
+        """The condition whose prompt this input uses (:func:`input_condition`)."""
+        return input_condition(bool(self.image), bool(self.instruction))
+
+
+def input_condition(image: bool, instruction: bool) -> str:
+    """The condition whose prompt an input showing an ``image`` and/or an ``instruction`` uses:
+    ``full``, ``instruction_only`` or ``image_only`` (a ``mismatched`` input writes as ``full``).
+
+    The one rule for a store's inputs (:attr:`InputKey.condition`) and a single query's
+    (:func:`probing.extract.query.query_states`).
+
+    Example:
+        >>> input_condition(image=True, instruction=False), InputKey("", "mug.grasp.0").condition
+        ('image_only', 'instruction_only')
+    """
+    if not (image or instruction):
+        raise ValueError("an input needs an image, an instruction, or both")
+    if not image:
+        return "instruction_only"
+    return "full" if instruction else "image_only"
 
 
 def check_condition(name: str) -> str:
@@ -249,8 +275,6 @@ class SampleProtocol:
 
 def default_instructions() -> list[Any]:
     """The packaged 340-instruction prompt set."""
-    from prompts import load_instructions
-
     return load_instructions()
 
 
@@ -259,13 +283,9 @@ def pick_image_set(
 ) -> dict[str, list[Path]]:
     """``{category: [paths]}``: a ready mapping as given, ``per_category`` images of every
     category picked from a UMD-layout folder, or from the embedded synthetic set for None."""
-    from affprobe.umd import pick_images
-
     if isinstance(images, Mapping):
         return {c: [Path(p) for p in paths] for c, paths in images.items()}
     if images is None:
-        from affprobe.synth import default_image_root
-
         return pick_images(default_image_root(), per_category=per_category, seed=0)
     root = Path(images).expanduser()
     if not root.is_dir():

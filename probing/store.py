@@ -37,9 +37,6 @@ from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
 from probing.samples import check_condition
 
-#: The ``run.json`` kind of a store folder: the command that makes it.
-STORE_KIND = "probe extract"
-
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
     "instruction_id",
@@ -148,6 +145,14 @@ class Store:
     def states(self, condition: str) -> np.ndarray:
         """The ``[N, L+1, d]`` states of one condition, as stored (float32 or float16)."""
         return np.array(memmap_states(self.states_file(condition)))
+
+    def describe(self) -> str:
+        """One line: the folder, its conditions, ``samples x layers x width``, the dtype, the
+        pooling and the model (what ``probe extract`` prints)."""
+        m = self.manifest
+        shape = f"{len(self.index)} x {m['num_layers']} x {m['hidden_size']}"
+        return (f"{self.path}: {', '.join(self.conditions)} ({shape}, {m['dtype']}, "
+                f"{m['pooling']} token) from {m['model']}")
 
     def verify(self, conditions: Iterable[str] | None = None) -> None:
         """Check the index and the states files of ``conditions`` (default: all) against the

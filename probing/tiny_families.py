@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from affprobe.io import sha256_json
+from probing.tiny_model import tokenizer_corpus, train_tokenizer
 
 #: The families :func:`build_family_model` builds: Hugging Face ``model_type`` values.
 FAMILIES: tuple[str, ...] = (
@@ -104,8 +105,6 @@ def bench_family_spec(seed: int = 0) -> FamilySpec:
 
 
 def _corpus() -> list[str]:
-    from probing.tiny_model import tokenizer_corpus
-
     return tokenizer_corpus() + ["USER ASSISTANT User Assistant model"]
 
 
@@ -113,9 +112,7 @@ def _tokenizer(specials: tuple[str, ...], vocab: int, **kwargs: Any):
     """A byte-level BPE over the prompt set with ``specials`` first, as a fast tokenizer."""
     from transformers import PreTrainedTokenizerFast
 
-    from probing.tiny_model import _train_tokenizer
-
-    bpe = _train_tokenizer(_corpus(), vocab_size=vocab)
+    bpe = train_tokenizer(_corpus(), vocab_size=vocab)
     bpe.add_special_tokens(list(specials))
     return PreTrainedTokenizerFast(tokenizer_object=bpe, **kwargs)
 

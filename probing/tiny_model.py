@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from affprobe.io import cache_dir, sha256_json
+from prompts import load_instructions
 
 #: Qwen's special tokens, in the order they get ids 0.. in the tiny vocabulary.
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -93,15 +94,14 @@ TINY_SPECS: dict[str, TinySpec] = {
 def tokenizer_corpus() -> list[str]:
     """The text the tiny tokenizer is trained on: the prompt set (as the model sees it) and the
     words of the chat template."""
-    from prompts import load_instructions
-
     texts = ["user assistant system", "You are a helpful assistant."]
     for instruction in load_instructions():
         texts += [instruction.text, instruction.text.lower()]
     return texts
 
 
-def _train_tokenizer(corpus: Iterable[str], vocab_size: int):
+def train_tokenizer(corpus: Iterable[str], vocab_size: int):
+    """A byte-level BPE of ``vocab_size`` trained on ``corpus``, the Qwen special tokens first."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
     tokenizer = Tokenizer(models.BPE())
@@ -122,7 +122,7 @@ def _processor(spec: TinySpec, corpus: list[str]):
     from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
     from transformers.models.qwen3_vl.video_processing_qwen3_vl import Qwen3VLVideoProcessor
 
-    bpe = _train_tokenizer(corpus, vocab_size=spec.vocab_size - 24)
+    bpe = train_tokenizer(corpus, vocab_size=spec.vocab_size - 24)
     tokenizer = PreTrainedTokenizerFast(
         tokenizer_object=bpe,
         eos_token="<|im_end|>",

@@ -6,7 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from prompts.validate import MAX_PAIR_OVERLAP
+from prompts.instructions import (
+    DEFAULT_PATH,
+    PromptSetError,
+    check_export_path,
+    export,
+    load_instructions,
+)
+from prompts.validate import MAX_PAIR_OVERLAP, validate
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,9 +35,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from prompts import DEFAULT_PATH, PromptSetError, export, load_instructions, validate
-    from prompts.instructions import check_export_path
-
     path = args.file or DEFAULT_PATH
     if args.export is not None:
         check_export_path(args.export)

@@ -25,8 +25,8 @@ import torch
 from torch import nn
 
 from affprobe.checkpoints import resolve_checkpoint
-from affprobe.errors import CorruptFileError
 from affprobe.io import cache_dir, read_json
+from affprobe.weights import loading_weights
 from segmentation.config import BACKBONE_BLOCKS, BACKBONE_PATCH_SIZE, BACKBONES, DEFAULT_TAPS
 
 #: ImageNet statistics, as in the DINOv2 image processor.
@@ -174,18 +174,10 @@ def load_backbone(
     fix = ("delete the folder; it is rebuilt on the next use" if name_or_path == "tiny"
            else "restore the backbone's checkpoint folder")
     read_json(folder / "config.json", fix=fix)  # a missing or corrupt config, named
-    try:
-        with _quiet_transformers():
-            model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
-    except Exception as err:  # safetensors' own error type, or transformers' OSError
-        if type(err).__name__ != "SafetensorError" and not (
-                isinstance(err, OSError) and err.errno is None):
-            raise
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        weights = folder / "model.safetensors"
-        where = weights if weights.is_file() else folder
-        raise CorruptFileError(f"{where}: cannot load the DINOv2 backbone ({reason}); {fix}"
-                               ) from None
+    weights = folder / "model.safetensors"
+    where = weights if weights.is_file() else folder
+    with loading_weights(where, "the DINOv2 backbone", fix), _quiet_transformers():
+        model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
     return FrozenDinov2(model, taps, norm)
 
 

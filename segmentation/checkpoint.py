@@ -4,7 +4,8 @@ Weights files (``best.safetensors``, ``last.safetensors``) hold the trained para
 buffers only: the frozen backbone is rebuilt from ``config.backbone``; the safetensors metadata
 names the format and the architecture. The training state (``state.pt``: optimizer state,
 epochs done, best so far, torch RNG state) is read with ``torch.load(weights_only=True)``.
-``run.json`` holds the :class:`TrainConfig`. How these files are committed together after
+``run.json`` holds the :class:`TrainConfig` (read by
+:func:`segmentation.run_config.read_run_config`). How these files are committed together after
 every epoch is :mod:`segmentation.epochs`' job. A file that cannot be read is one error naming
 it.
 
@@ -19,12 +20,10 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import os
 import pickle
 import re
-import typing
 from pathlib import Path
 from typing import Any
 
@@ -34,55 +33,12 @@ from torch import nn
 from affprobe.device import resolve_device
 from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path
-from affprobe.runfolder import read_run_record
-from segmentation.config import WEIGHTS, AugmentConfig, TrainConfig
+from affprobe.weights import load_safetensors, safetensors_metadata
+from segmentation.config import WEIGHTS, TrainConfig, weights_file
 from segmentation.model import build_model
-from segmentation.outputs import TRAIN
+from segmentation.run_config import read_run_config
 
 WEIGHTS_FORMAT = "affprobe-segmentation-1"
-
-
-#: Settings an older ``run.json`` lacks, and the values such a run was trained with: raw taps,
-#: and the validation carve-out drawn with the run's own seed.
-_LEGACY = {"tap_norm": lambda data: False, "split_seed": lambda data: data.get("seed", 42)}
-
-
-def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a TrainConfig from its JSON form (lists back to tuples; unknown keys ignored;
-    a run recorded without a later setting gets the value it was trained with)."""
-    hints = typing.get_type_hints(TrainConfig)
-    data = {**{k: legacy(data) for k, legacy in _LEGACY.items() if k not in data}, **data}
-    values: dict[str, Any] = {}
-    for f in dataclasses.fields(TrainConfig):
-        if f.name not in data:
-            continue
-        value = data[f.name]
-        if f.name == "augmentation" and isinstance(value, dict):
-            value = AugmentConfig(**value)
-        elif isinstance(value, list) and "tuple" in str(hints[f.name]):
-            value = tuple(value)
-        values[f.name] = value
-    return TrainConfig(**values)
-
-
-def read_run_config(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, dict[str, Any]]:
-    """The config of a training run folder and the whole ``run.json`` it came from."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise FileNotFoundError(f"run folder {run_dir} does not exist")
-    info = read_run_record(run_dir)
-    if info is None:
-        raise FileNotFoundError(f"{run_dir} is not a training run: missing {run_dir / 'run.json'}")
-    if info.get("kind") != TRAIN:
-        made_by = f"was made by `{info['kind']}`" if info.get("kind") else "names no command"
-        raise ValueError(f"{run_dir} is not a training run: its run.json {made_by}, not "
-                         f"`{TRAIN}`; pass a folder made by `{TRAIN}`")
-    config = info.get("config")
-    try:
-        return config_from_dict(config), info
-    except (TypeError, AttributeError) as err:
-        raise CorruptFileError(f"{run_dir / 'run.json'}: its config is not a training config "
-                               f"({err}); restore the file") from None
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -124,24 +80,14 @@ def _reason(err: BaseException) -> str:
     return text.splitlines()[0].split(". ")[0] if text else type(err).__name__
 
 
-def _damaged(path: Path, err: BaseException) -> CorruptFileError:
-    reason = _reason(err)
-    return CorruptFileError(f"{path}: not a complete safetensors file ({reason}); restore it "
-                            "from a copy, or train the run again")
+#: What to do about a damaged weights file of a run.
+_RESTORE_WEIGHTS = "restore it from a copy, or train the run again"
 
 
 def check_weights(path: str | os.PathLike[str], arch: str) -> Path:
     """``path`` if it is a weights file of this toolkit for ``arch`` (only its header is read)."""
-    from safetensors import safe_open
-
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing weights file {path}")
-    try:
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-    except Exception as err:  # safetensors raises its own SafetensorError on bad bytes
-        raise _damaged(path, err) from None
+    meta = safetensors_metadata(path, fix=_RESTORE_WEIGHTS)
     if meta.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path} is not an affprobe segmentation checkpoint (metadata {meta})")
     if meta.get("arch") != arch:
@@ -154,14 +100,9 @@ def check_weights(path: str | os.PathLike[str], arch: str) -> Path:
 
 def load_weights(model: nn.Module, path: str | os.PathLike[str], arch: str) -> None:
     """Load trained weights saved by :func:`save_weights`, checking the architecture and keys."""
-    from safetensors.torch import load_file
-
     path = check_weights(path, arch)
     target = unwrap(model)
-    try:
-        state = load_file(str(path))
-    except Exception as err:
-        raise _damaged(path, err) from None
+    state = load_safetensors(path, fix=_RESTORE_WEIGHTS)
     expected = trained_state_dict(target)
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -221,11 +162,11 @@ def load_run(
     """The model of a run folder (``best`` or ``last`` weights) in eval mode, and its config."""
     run_dir = Path(run_dir)
     if which not in WEIGHTS:
-        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+        raise ValueError(f"which must be {' or '.join(map(repr, WEIGHTS))}, got {which!r}")
     config, _ = read_run_config(run_dir)
     if isinstance(device, str):
         device = resolve_device(device)
-    weights = check_weights(run_dir / f"{which}.safetensors", config.arch)
+    weights = check_weights(run_dir / weights_file(which), config.arch)
     model = build_model(config)
     load_weights(model, weights, config.arch)
     return model.to(device).eval(), config

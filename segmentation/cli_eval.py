@@ -75,7 +75,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from segmentation.evaluate import evaluate_checkpoint, evaluate_folders, per_class_markdown
+    from segmentation.evaluate import (  # lazy: torch; keeps `segment --help` fast
+        evaluate_checkpoint,
+        evaluate_folders,
+        per_class_markdown,
+    )
 
     folders = args.pred is not None or args.gt is not None
     checkpoint = args.checkpoint is not None or args.data is not None
@@ -107,7 +111,7 @@ def run_eval(args: argparse.Namespace) -> int:
 def run_predict(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from segmentation.predict import iter_predictions
+    from segmentation.predict import iter_predictions  # lazy: torch, as above
 
     single = len(args.image) == 1 and Path(args.image[0]).is_file()
     results = iter_predictions(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
@@ -128,7 +132,7 @@ def parse_run(text: str) -> tuple[str, list[str]]:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from segmentation.report import write_report
+    from segmentation.report import write_report  # lazy: numpy and matplotlib, as above
 
     runs: dict[str, list[str]] = {}
     for text in args.run:

@@ -1,6 +1,6 @@
 """``segment run`` and ``segment demo``: thin layers over :mod:`segmentation.protocol`.
 
-The flags of ``run`` are generated from :class:`~segmentation.protocol.ProtocolConfig` (its own
+The flags of ``run`` are generated from :class:`~segmentation.plan.ProtocolConfig` (its own
 fields, every training setting of :class:`~segmentation.config.TrainConfig`, every evaluation
 setting of :class:`~segmentation.config.EvalConfig` and the report's as ``--report-*``).
 
@@ -17,7 +17,7 @@ import argparse
 import time
 
 from affprobe.config import add_config_arguments, config_from_arguments
-from segmentation.protocol import ProtocolConfig
+from segmentation.plan import ProtocolConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -46,14 +46,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from segmentation.protocol import run_protocol
+    from segmentation.protocol import run_protocol  # lazy: torch; keeps `segment --help` fast
 
     print(f"wrote {run_protocol(config_from_arguments(args.spec, args))}")
     return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from segmentation.protocol import demo, demo_config
+    from segmentation.protocol import demo, demo_config  # lazy: torch, as above
 
     start = time.perf_counter()
     path = demo(args.out, progress=not args.no_progress)

@@ -1,21 +1,23 @@
 """``segment train``, ``segment normals``, ``segment normals-audit``, ``segment curves``.
 
-Thin wrappers over :func:`segmentation.trainer.train`,
-:func:`segmentation.normals.normals_from_depth`, :func:`segmentation.normals.audit_dataset`
-and :func:`segmentation.plots.plot_curves`. Their settings' flags are generated from
-:class:`~segmentation.config.TrainConfig`, :class:`~segmentation.config.NormalsConfig` and
-:class:`~segmentation.config.AuditConfig`.
+Thin wrappers over :func:`segmentation.trainer.train` (with ``--resume``, from
+:func:`segmentation.run_config.stored_config`), :func:`segmentation.normals_writer.write_normals`,
+:func:`segmentation.normals.audit_dataset` and :func:`segmentation.plots.plot_curves`. Their
+settings' flags are generated from :class:`~segmentation.config.TrainConfig`,
+:class:`~segmentation.config.NormalsConfig` and :class:`~segmentation.config.AuditConfig`.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 from pathlib import Path
 
 from affprobe.config import ConfigSpec, add_config_arguments, config_from_arguments
+from affprobe.distributed import is_main_process
+from affprobe.io import write_json
 from segmentation.config import AuditConfig, DataConfig, ModelConfig, NormalsConfig, TrainConfig
+from segmentation.run_config import stored_config
 
 #: argparse default of the ``train`` flags, so that ``--resume`` can tell the flags given
 #: (which override the stored run's settings) from the ones left out.
@@ -70,16 +72,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def train_config(spec: ConfigSpec, args: argparse.Namespace) -> TrainConfig:
     """The config of ``segment train``: the defaults (or, with ``--resume``, the stored run's
-    settings), overridden by the flags given."""
-    from segmentation.checkpoint import read_run_config
-
-    base = TrainConfig()
-    if args.resume is True:
-        out = Path(args.out)
-        if not out.is_dir():
-            raise FileNotFoundError(f"nothing to resume: {out} does not exist")
-        if (out / "run.json").is_file():  # else the run never started: the flags given count
-            base = read_run_config(out)[0]
+    settings, :func:`segmentation.run_config.stored_config`), overridden by the flags given."""
+    base = stored_config(args.out) if args.resume is True else TrainConfig()
     filled = argparse.Namespace(**vars(args))
     for leaf in spec.leaves:
         if getattr(args, leaf.dest) is _NOT_GIVEN:
@@ -91,53 +85,28 @@ def train_config(spec: ConfigSpec, args: argparse.Namespace) -> TrainConfig:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from segmentation.trainer import train
+    from segmentation.trainer import train  # lazy: torch; keeps `segment --help` fast
 
     config = train_config(args.spec, args)
     run_dir = train(config, progress=not args.no_progress, stop_after=args.stop_after)
-    if os.environ.get("RANK", "0") == "0":
+    if is_main_process():
         print(f"run folder: {run_dir}")
     return 0
 
 
 def _normals(args: argparse.Namespace) -> int:
-    import numpy as np
-    from PIL import Image
+    from segmentation.normals_writer import write_normals  # lazy: numpy and PIL, as above
 
-    from affprobe.io import atomic_path
-    from affprobe.runfolder import mark_folder
-    from affprobe.umd import KINECT_V1, read_depth
-    from segmentation.normals import (
-        neighbour_consistency_deg,
-        normals_from_depth,
-        normals_to_rgb,
-        parse_intrinsics,
-    )
-    from segmentation.outputs import NORMALS, open_output
-
-    config = config_from_arguments(args.spec, args)
-    config.validate()
-    intrinsics = parse_intrinsics(config.intrinsics) if config.intrinsics else KINECT_V1
-    depth_path = Path(args.depth)
-    depth = read_depth(depth_path)
-    normals, valid = normals_from_depth(depth, intrinsics, config.median, config.max_jump)
-    stem = depth_path.name.removesuffix(".png").removesuffix("_depth")
-    with open_output(args.out, NORMALS) as out:
-        mark_folder(out, NORMALS, config, depth=str(depth_path), intrinsics_used=intrinsics)
-        with atomic_path(out / f"{stem}_normals.png") as tmp:
-            Image.fromarray(normals_to_rgb(normals)).save(tmp, format="PNG")
-        with atomic_path(out / f"{stem}_normals.npy") as tmp, open(tmp, "wb") as fh:
-            np.save(fh, normals)
+    written = write_normals(args.depth, args.out, config_from_arguments(args.spec, args))
     print(
-        f"{out / (stem + '_normals.png')}: {valid.mean():.1%} of pixels have a normal; "
-        f"neighbour consistency {neighbour_consistency_deg(normals, valid):.2f} deg"
+        f"{written.png}: {written.valid_fraction:.1%} of pixels have a normal; "
+        f"neighbour consistency {written.consistency_deg:.2f} deg"
     )
     return 0
 
 
 def _audit(args: argparse.Namespace) -> int:
-    from affprobe.io import write_json
-    from segmentation.normals import audit_dataset
+    from segmentation.normals import audit_dataset  # lazy: numpy, as above
 
     result = audit_dataset(args.data, config_from_arguments(args.spec, args))
     for key, value in result.items():
@@ -148,7 +117,7 @@ def _audit(args: argparse.Namespace) -> int:
 
 
 def _curves(args: argparse.Namespace) -> int:
-    from segmentation.plots import plot_curves
+    from segmentation.plots import plot_curves  # lazy: numpy and matplotlib, as above
 
     plot_curves([Path(r) / "metrics.csv" for r in args.runs],
                 labels=[Path(r).name for r in args.runs], path=args.out)

@@ -3,7 +3,7 @@
 Each field declares its command-line flag with :func:`affprobe.config.option`; the ``segment``
 commands generate their flags from these classes and build the config back from them.
 ``validate()`` checks a whole config (sizes, ranges, names, files, the device) before a model
-loads or data is read, and every stage calls it first. Configs are written into the
+loads or data is read, and returns it; every stage calls it first. Configs are written into the
 ``run.json`` beside every output. This module imports neither torch nor numpy, so the command
 line starts fast.
 
@@ -44,7 +44,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from affprobe.config import nested, option, split_list
-from affprobe.device import check_device
+from affprobe.device import check_device, cuda_available
+from affprobe.taxonomy import affordance_id
 
 #: Registry names of the backbones and the Hugging Face ids they stand for (``tiny`` is a
 #: random DINOv2 built locally, see :mod:`segmentation.backbone`).
@@ -65,8 +66,13 @@ DETECTORS: dict[str, str] = {
     "grounding-dino-tiny": "IDEA-Research/grounding-dino-tiny",
     "grounding-dino-base": "IDEA-Research/grounding-dino-base",
 }
-#: Isolation regimes (``none``: the raw image) and the gray the background becomes.
-ISOLATIONS = ("none", "oracle", "gdino-name", "gdino-generic")
+#: The isolation regimes of Tab. 5: the object composited onto gray through a SAM mask, its box
+#: from the ground truth (``oracle``) or Grounding DINO prompted with the category name or a
+#: generic prompt (:mod:`segmentation.isolation`).
+REGIMES = ("oracle", "gdino-name", "gdino-generic")
+#: Every setting of ``isolation``: ``none`` (the raw image) and the regimes.
+ISOLATIONS = ("none", *REGIMES)
+#: The gray the background becomes.
 DEFAULT_GRAY = 128
 #: How ``segment predict`` fits an image to the network input (see :class:`PredictConfig`).
 FITS = ("auto", "crop", "square")
@@ -80,6 +86,8 @@ ARCHITECTURES = ("dinov2-decoder", "deeplabv3")
 SPLITS = ("train", "val", "trainval", "test")
 NORMAL_SOURCES = ("depth", "file")
 NORMAL_REGIONS = ("object", "valid")
+#: Which weights of a run a stage reads: those of the best validation loss so far, or the last
+#: epoch's (the files :func:`weights_file` names).
 WEIGHTS = ("best", "last")
 #: The Eq. (3) / Eq. (2) threshold on the sigmoid maps.
 DEFAULT_TAU = 0.5
@@ -91,6 +99,16 @@ DEFAULT_MAX_JUMP = 0.05
 DEFAULT_WEIGHT_CAP = 15.0
 
 Config = TypeVar("Config")
+
+
+def weights_file(which: str) -> str:
+    """The file name of a run's ``best`` or ``last`` weights (:data:`WEIGHTS`).
+
+    >>> weights_file("best")
+    'best.safetensors'
+    """
+    _check_choice("weights", which, WEIGHTS)
+    return f"{which}.safetensors"
 
 
 def configure(cls: type[Config], config: Config | None = None, **settings: Any) -> Config:
@@ -131,10 +149,7 @@ def check_run_device(device: str) -> None:
     """``auto``, ``cpu``, ``cuda`` or ``cuda:N``; CUDA only where torch sees a GPU."""
     check_device(device)
     if device.startswith("cuda"):
-        import torch
-
-        _require(torch.cuda.is_available(),
-                 f"device {device!r} requested but torch sees no CUDA device")
+        _require(cuda_available(), f"device {device!r} requested but torch sees no CUDA device")
 
 
 def _check_tau(tau: float) -> None:
@@ -148,18 +163,12 @@ def _check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
 
 def frame_size(root: str | os.PathLike[str]) -> tuple[int, int]:
     """Height and width of the first frame of a UMD-layout folder (read from its RGB header)."""
-    from PIL import Image
-
-    from affprobe.umd import UMDDataset
+    from affprobe.images import image_size  # lazy: keeps this leaf free of numpy and PIL
+    from affprobe.umd import UMDDataset  # lazy: as above
 
     frames = UMDDataset(root).frames()
     _require(bool(frames), f"{root} holds no frames (no tools/<tool>_<NN>/*_rgb.jpg)")
-    try:
-        with Image.open(frames[0].rgb_path) as image:
-            width, height = image.size
-    except (OSError, SyntaxError) as err:  # PIL's UnidentifiedImageError is an OSError
-        raise ValueError(f"corrupt image {frames[0].rgb_path}: {err}") from None
-    return height, width
+    return image_size(frames[0].rgb_path)
 
 
 @dataclass
@@ -175,7 +184,7 @@ class AugmentConfig:
     contrast: float = option(0.2, help="largest relative contrast change")
     saturation: float = option(0.2, help="largest relative saturation change")
 
-    def validate(self) -> None:
+    def validate(self) -> AugmentConfig:
         _require(self.rotate_deg >= 0, f"rotate_deg must be >= 0, got {self.rotate_deg}")
         _require(0.0 <= self.flip_prob <= 1.0, f"flip_prob must be in [0, 1], got {self.flip_prob}")
         _require(0 < self.scale_min <= self.scale_max,
@@ -185,6 +194,7 @@ class AugmentConfig:
         for name in ("brightness", "contrast", "saturation"):
             value = getattr(self, name)
             _require(0.0 <= value < 1.0, f"{name} must be in [0, 1), got {value}")
+        return self
 
 
 @dataclass
@@ -215,7 +225,7 @@ class DataConfig:
     max_frames: int | None = option(None, metavar="N",
                                     help="use N evenly spaced frames of each split")
 
-    def validate(self) -> None:
+    def validate(self) -> DataConfig:
         _require(self.crop > 0 and self.size > 0,
                  f"crop and size must be positive, got {self.crop} and {self.size}")
         _require(0.0 < self.val_fraction < 1.0,
@@ -227,6 +237,7 @@ class DataConfig:
         _require(self.max_frames is None or self.max_frames >= 1,
                  f"max_frames must be >= 1, got {self.max_frames}")
         self.augmentation.validate()
+        return self
 
 
 @dataclass
@@ -259,7 +270,7 @@ class ModelConfig:
              "from, as the paper's fine-tuned control (nothing downloads); without it the control "
              "starts from random weights and is labelled 'random init' in every report")
 
-    def validate(self) -> None:
+    def validate(self) -> ModelConfig:
         _check_choice("arch", self.arch, ARCHITECTURES)
         if self.arch == "dinov2-decoder":
             _check_backbone(self.backbone)
@@ -281,6 +292,7 @@ class ModelConfig:
         elif self.deeplab_weights is not None:
             path = Path(self.deeplab_weights).expanduser()
             _require(path.is_file(), f"DeepLabV3 weights file {path} does not exist")
+        return self
 
     def patch_size(self) -> int | None:
         """The backbone's patch size where it is known without loading it."""
@@ -330,8 +342,9 @@ class TrainConfig(DataConfig, ModelConfig):
     resume: bool = option(False, help="continue the run in --out (flags not given keep the "
                                       "run's values)")
 
-    def validate(self) -> None:
-        """Check every setting, then the data folder (its first frame's size) and the device."""
+    def validate(self) -> TrainConfig:
+        """Check every setting, then the data folder (its first frame's size) and the device;
+        return ``self``."""
         DataConfig.validate(self)
         ModelConfig.validate(self)
         for name in ("epochs", "batch_size"):
@@ -353,6 +366,7 @@ class TrainConfig(DataConfig, ModelConfig):
         _require(self.crop <= min(height, width),
                  f"crop {self.crop} is larger than the frames of {self.data} ({height}x{width})")
         check_run_device(self.device)
+        return self
 
 
 @dataclass
@@ -369,12 +383,13 @@ class IsolationConfig:
     gray: int = option(DEFAULT_GRAY, help="gray level (0-255, every channel) of the background")
     allow_download: bool = option(False, help="fetch a checkpoint that is not cached")
 
-    def validate(self) -> None:
+    def validate(self) -> IsolationConfig:
         _check_model("segmenter", self.segmenter, SEGMENTERS)
         _check_model("detector", self.detector, DETECTORS)
         _require(0.0 <= self.box_threshold < 1.0,
                  f"box_threshold must be in [0, 1), got {self.box_threshold}")
         _require(0 <= self.gray <= 255, f"gray must be in 0..255, got {self.gray}")
+        return self
 
 
 @dataclass
@@ -405,7 +420,7 @@ class EvalConfig:
                                  "DINO with the category name or a generic prompt")
     isolator: IsolationConfig = nested(IsolationConfig, prefix="")
 
-    def validate(self) -> None:
+    def validate(self) -> EvalConfig:
         _require(self.beta2 > 0, f"beta2 must be > 0, got {self.beta2}")
         _check_tau(self.tau)
         _check_choice("split", self.split, SPLITS)
@@ -417,6 +432,7 @@ class EvalConfig:
         _check_choice("isolation", self.isolation, ISOLATIONS)
         self.isolator.validate()
         check_run_device(self.device)
+        return self
 
 
 @dataclass
@@ -446,9 +462,7 @@ class PredictConfig:
     sheet_rows: int = option(8, help="images per contact-sheet page written with --out "
                                      "(0: none)")
 
-    def validate(self) -> None:
-        from affprobe.taxonomy import affordance_id
-
+    def validate(self) -> PredictConfig:
         for task in self.tasks or ():
             affordance_id(task)
         check_intrinsics(self.intrinsics)
@@ -465,6 +479,7 @@ class PredictConfig:
         _require(self.sheet_rows >= 0, f"sheet_rows must be >= 0, got {self.sheet_rows}")
         self.isolator.validate()
         check_run_device(self.device)
+        return self
 
 
 @dataclass
@@ -476,8 +491,9 @@ class ReportConfig:
     note: str | None = option(None, metavar="TEXT",
                               help="a line shown under the heading and under every figure")
 
-    def validate(self) -> None:
+    def validate(self) -> ReportConfig:
         _require(self.max_examples >= 1, f"max_examples must be >= 1, got {self.max_examples}")
+        return self
 
 
 @dataclass
@@ -490,10 +506,11 @@ class NormalsConfig:
     max_jump: float = option(DEFAULT_MAX_JUMP, help="largest depth step between neighbours of "
                                                     "one surface, relative to the depth")
 
-    def validate(self) -> None:
+    def validate(self) -> NormalsConfig:
         check_intrinsics(self.intrinsics)
         check_median(self.median)
         _require(self.max_jump > 0, f"max_jump must be > 0, got {self.max_jump}")
+        return self
 
 
 @dataclass
@@ -509,8 +526,9 @@ class AuditConfig:
         None, metavar="FX,FY,CX,CY", help="fx,fy,cx,cy (default: the folder's or Kinect v1)")
     progress: bool = option(True, help="show a progress bar")
 
-    def validate(self) -> None:
+    def validate(self) -> AuditConfig:
         _check_choice("split", self.split, ("train", "test", "all"))
         _require(self.limit is None or self.limit >= 0, f"limit must be >= 0, got {self.limit}")
         check_median(self.median)
         check_intrinsics(self.intrinsics)
+        return self

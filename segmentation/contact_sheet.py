@@ -29,6 +29,7 @@ import numpy as np
 from affprobe.figures import new_figure, save_figure
 from affprobe.taxonomy import AFFORDANCES
 from segmentation.config import DEFAULT_TAU
+from segmentation.overlay import render_overlay
 from segmentation.palette import PALETTE, colorize_labels, colorize_normals
 
 #: Largest side of a panel, pixels.
@@ -82,9 +83,7 @@ def _shrink(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarr
 def sheet_row(name: str, rgb: np.ndarray, result: Any, overlay: np.ndarray | None = None,
               tau: float = DEFAULT_TAU, max_side: int = MAX_SIDE) -> SheetRow:
     """The panels of a :class:`segmentation.predict.PredictResult` of the image ``rgb``
-    (``overlay``: its :func:`~segmentation.predict.render_overlay`, drawn here when None)."""
-    from segmentation.predict import render_overlay
-
+    (``overlay``: its :func:`~segmentation.overlay.render_overlay`, drawn here when None)."""
     height, width = rgb.shape[:2]
     scale = min(1.0, max_side / max(height, width))
     size = (max(1, round(width * scale)), max(1, round(height * scale)))

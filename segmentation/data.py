@@ -47,12 +47,16 @@ from segmentation.normals import normals_from_depth
 from segmentation.targets import multilabel_target
 
 _NORMALS_CACHE_VERSION = 1
+#: The carve-out's defaults (``split_seed``, ``val_fraction``) come from here, as in training.
+_DATA_DEFAULTS = DataConfig()
 
 
 def split_frames(
-    dataset: UMDDataset, split: str, seed: int = 42, val_fraction: float = 0.3
+    dataset: UMDDataset, split: str, seed: int = _DATA_DEFAULTS.split_seed,
+    val_fraction: float = _DATA_DEFAULTS.val_fraction,
 ) -> list[Frame]:
-    """The frames of ``split`` (see the module docstring), in dataset order."""
+    """The frames of ``split`` (see the module docstring), in dataset order; ``seed`` and
+    ``val_fraction`` default to :class:`DataConfig`'s, so the carve-out is training's."""
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     if not dataset.split:

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from affprobe.taxonomy import NUM_AFFORDANCES
+from affprobe.weights import load_safetensors
 
 #: ImageNet statistics, which torchvision's ResNet weights expect.
 IMAGE_MEAN = (0.485, 0.456, 0.406)
@@ -69,9 +70,7 @@ class DeepLabV3Affordance(nn.Module):
         if not path.is_file():
             raise FileNotFoundError(f"DeepLabV3 weights file {path} does not exist")
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            state = load_file(str(path))
+            state = load_safetensors(path, fix="restore it, or pass another --deeplab-weights")
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(state, dict) and "state_dict" in state:

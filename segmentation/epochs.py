@@ -52,11 +52,13 @@ from pathlib import Path
 
 from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, commit, fsync_tree, read_json, sha256_file, write_json
+from segmentation.config import weights_file
+from segmentation.plots import plot_curves
 
 POINTER = "current.json"
 EPOCHS = "epochs"
-LAST = "last.safetensors"
-BEST = "best.safetensors"
+LAST = weights_file("last")
+BEST = weights_file("best")
 STATE = "state.pt"
 METRICS = "metrics.csv"
 CURVES = "curves.png"
@@ -248,8 +250,6 @@ def publish(run_dir: str | os.PathLike[str], committed: Committed, curves: bool 
     metrics = committed.folder / METRICS
     fresh = _holds(run_dir / METRICS, metrics, committed.sha256[METRICS])
     if curves and not (fresh and (run_dir / CURVES).is_file()):
-        from segmentation.plots import plot_curves
-
         try:
             plot_curves([metrics], labels=[run_dir.name], path=run_dir / CURVES)
         except OSError as err:

@@ -17,7 +17,7 @@ Outputs of an evaluation folder:
   isolated (:mod:`segmentation.isolation`);
 * ``run.json``: kind ``segment eval``, the config and library versions.
 
-The folder is opened with :func:`segmentation.outputs.open_output` (owned by ``segment eval``,
+The folder is opened with :func:`affprobe.runfolder.output_folder` (owned by ``segment eval``,
 locked, checked for writability before the model loads) and marked before anything else is
 written; a redo removes the previous outputs first, and ``summary.json`` is written last, so a
 folder with a ``summary.json`` holds a complete evaluation.
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import math
 import os
@@ -44,15 +45,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
 from affprobe.device import resolve_device
+from affprobe.images import open_image
 from affprobe.io import atomic_path, write_json, write_text
-from affprobe.runfolder import mark_folder
+from affprobe.kinds import SEGMENT_EVAL
+from affprobe.runfolder import mark_folder, output_folder
 from affprobe.tables import Table
+from segmentation.checkpoint import load_run
 from segmentation.collapse import collapse
 from segmentation.config import EvalConfig, configure
-from segmentation.outputs import EVAL, open_output
+from segmentation.data import UMDSegmentationDataset
+from segmentation.deeplab import initialisation
+from segmentation.isolation import IsolatedFrames, isolation_settings, load_isolator
 from segmentation.palette import colorize_labels, colorize_normals
+from segmentation.run_config import read_run_config
 from segmentation.scoring import NormalScorer, SegmentationScorer, check_label_map
 
 
@@ -71,6 +80,8 @@ class EvalResult:
 OUTPUT_FILES = ("per_image.csv", "per_class.csv", "per_class.md", "normals_per_tool.csv",
                 "isolation.csv", "summary.json")
 CHECKPOINT_FOLDERS = ("pred", "gt", "examples")
+#: What a label PNG must be, for the error messages.
+LABEL_EXPECTED = "a single-channel label PNG (8-bit greyscale ids 0..7)"
 
 
 # --- label PNGs -----------------------------------------------------------------------------
@@ -94,21 +105,13 @@ def write_label_png(path: str | os.PathLike[str], labels: Any) -> Path:
 
 def read_label_png(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a single-channel label PNG as uint8 [H, W], checking ids are in 0..7."""
-    from PIL import Image, UnidentifiedImageError
-
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing label PNG {path}")
-    try:
-        with Image.open(path) as image:
-            mode = image.mode
-            arr = np.asarray(image)
-    except (UnidentifiedImageError, OSError) as err:
-        raise ValueError(f"corrupt label PNG {path}: {err}") from None
+    image = open_image(path, expected=LABEL_EXPECTED)
+    mode, arr = image.mode, np.asarray(image)
     if mode not in ("L", "P", "I", "I;16", "I;16B", "I;16L"):
         raise ValueError(
-            f"{path}: PIL mode {mode!r}; expected a single-channel label PNG (8-bit greyscale "
-            "ids 0..7, as the official scorer reads them), not a colour image"
+            f"{path}: PIL mode {mode!r}; expected {LABEL_EXPECTED} as the official scorer reads "
+            "them, not a colour image"
         )
     return check_label_map(arr.astype(np.int64), name=str(path))
 
@@ -192,7 +195,7 @@ def write_outputs(
 
 def _start(out: Path, config: EvalConfig, folders: tuple[str, ...] = (), **extra: Any) -> None:
     """Mark an (open) evaluation folder and remove the outputs of an earlier evaluation."""
-    mark_folder(out, EVAL, config, **extra)
+    mark_folder(out, SEGMENT_EVAL, config, **extra)
     for name in OUTPUT_FILES:
         (out / name).unlink(missing_ok=True)
     for name in folders:
@@ -243,7 +246,7 @@ def evaluate_folders(
     if config.limit is not None:
         pairs = pairs[: config.limit]
     extra = {"pred_dir": str(pred_dir), "gt_dir": str(gt_dir)}
-    folder = contextlib.nullcontext() if out_dir is None else open_output(out_dir, EVAL)
+    folder = contextlib.nullcontext() if out_dir is None else output_folder(out_dir, SEGMENT_EVAL)
     with folder as out:
         if out is not None:
             _start(out, config, **extra)
@@ -302,10 +305,6 @@ def evaluate_checkpoint(
     object composited onto gray before the crop (:class:`segmentation.isolation.IsolatedFrames`);
     the ground truth is the frame's own, ``isolation.csv`` records each frame's box and source.
     """
-    from segmentation.checkpoint import load_run, read_run_config
-    from segmentation.deeplab import initialisation
-    from segmentation.isolation import isolation_settings, load_isolator
-
     config = configure(EvalConfig, config, **settings)
     isolated = config.isolation != "none"
     default = f"eval-{config.split}" + (f"-{config.isolation}" if isolated else "")
@@ -322,7 +321,7 @@ def evaluate_checkpoint(
         "size": train_config.size,
         "isolation": isolation_settings(config.isolation, config.isolator),
     }
-    with open_output(out, EVAL):
+    with output_folder(out, SEGMENT_EVAL):
         device = resolve_device(config.device)
         model, train_config = load_run(run_dir, device, config.weights)
         isolator = load_isolator(config.isolation, config.isolator, device)
@@ -351,14 +350,7 @@ def _run_checkpoint(
 ) -> tuple[SegmentationScorer, NormalScorer | None, dict[str, dict[str, Any]]]:
     """Predict a split with a run's model, writing label PNGs and examples; score them. Returns
     the scorers and, with an ``isolator``, each frame's isolation record."""
-    import dataclasses
-
-    import torch
-    from torch.utils.data import DataLoader
     from tqdm import tqdm
-
-    from segmentation.data import UMDSegmentationDataset
-    from segmentation.isolation import IsolatedFrames
 
     data_config = dataclasses.replace(train_config, max_frames=None)
     if isolator is None:

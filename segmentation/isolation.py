@@ -47,9 +47,10 @@ import numpy as np
 import torch
 
 from affprobe.checkpoints import resolve_checkpoint
-from affprobe.errors import CorruptFileError
 from affprobe.io import read_json
-from segmentation.config import DEFAULT_GRAY, DETECTORS, SEGMENTERS, IsolationConfig
+from affprobe.weights import loading_weights
+from segmentation.backbone import _quiet_transformers
+from segmentation.config import DEFAULT_GRAY, DETECTORS, REGIMES, SEGMENTERS, IsolationConfig
 from segmentation.data import UMDSegmentationDataset
 
 #: The generic prompt of the ``gdino-generic`` regime (Sec. 6.3).
@@ -104,8 +105,6 @@ def composite(rgb: np.ndarray, mask: np.ndarray, gray: int = DEFAULT_GRAY) -> np
 def _load_pretrained(name: str, registry: dict[str, str], what: str, model_type: str,
                      model_class: Any, processor_class: Any, allow_download: bool,
                      device: torch.device) -> tuple[Any, Any]:
-    from segmentation.backbone import _quiet_transformers
-
     folder = resolve_checkpoint(registry.get(name, name), allow_download=allow_download,
                                 what=what, flag="--allow-download",
                                 allow_patterns=DOWNLOAD_PATTERNS)
@@ -119,17 +118,9 @@ def _load_pretrained(name: str, registry: dict[str, str], what: str, model_type:
     if not any((folder / file).is_file() for file in _PROCESSOR_FILES):
         raise FileNotFoundError(f"{folder} has no processor settings "
                                 f"({' or '.join(_PROCESSOR_FILES)}); {fix}")
-    try:
-        with _quiet_transformers():
-            model = model_class.from_pretrained(folder, use_safetensors=True,
-                                                dtype=torch.float32)
-            processor = processor_class.from_pretrained(folder)
-    except Exception as err:  # safetensors' own error type, or transformers' OSError
-        if type(err).__name__ != "SafetensorError" and not (
-                isinstance(err, OSError) and err.errno is None):
-            raise
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CorruptFileError(f"{folder}: cannot load {what} ({reason}); {fix}") from None
+    with loading_weights(folder, what, fix), _quiet_transformers():
+        model = model_class.from_pretrained(folder, use_safetensors=True, dtype=torch.float32)
+        processor = processor_class.from_pretrained(folder)
     return model.to(device).eval(), processor
 
 
@@ -226,9 +217,9 @@ class Isolator:
 
     def __init__(self, regime: str, segmenter: Segmenter, detector: Detector | None = None,
                  gray: int = DEFAULT_GRAY) -> None:
-        if regime not in ("oracle", "gdino-name", "gdino-generic"):
-            raise ValueError(f"unknown isolation regime {regime!r}; expected oracle, "
-                             "gdino-name or gdino-generic")
+        if regime not in REGIMES:
+            raise ValueError(f"unknown isolation regime {regime!r}; expected "
+                             f"{', '.join(REGIMES[:-1])} or {REGIMES[-1]}")
         if regime != "oracle" and detector is None:
             raise ValueError(f"isolation {regime!r} needs a Grounding DINO detector")
         self.regime, self.segmenter, self.detector, self.gray = regime, segmenter, detector, gray

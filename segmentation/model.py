@@ -29,6 +29,7 @@ from torch import nn
 from affprobe.taxonomy import NUM_AFFORDANCES
 from segmentation.backbone import IMAGE_MEAN, IMAGE_STD, FrozenDinov2, load_backbone
 from segmentation.config import ARCHITECTURES, ModelConfig
+from segmentation.deeplab import build_deeplabv3
 
 #: The affordance head's initial probability (its bias is the logit of it).
 PRIOR = 0.01
@@ -163,7 +164,5 @@ def build_model(config: ModelConfig) -> nn.Module:
         )
         return AffordanceDecoderModel(backbone, config)
     if config.arch == "deeplabv3":
-        from segmentation.deeplab import build_deeplabv3
-
         return build_deeplabv3(config)
     raise ValueError(f"unknown arch {config.arch!r}; expected one of {', '.join(ARCHITECTURES)}")

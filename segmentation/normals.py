@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from affprobe.umd import Intrinsics
+from affprobe.umd import Intrinsics, UMDDataset
 from segmentation.config import (
     DEFAULT_MAX_JUMP,
     DEFAULT_MEDIAN,
@@ -208,8 +208,6 @@ def audit_dataset(
     against the exact normals.
     """
     from tqdm.auto import tqdm
-
-    from affprobe.umd import UMDDataset
 
     config = configure(AuditConfig, config, **settings)
     split = None if config.split == "all" else config.split

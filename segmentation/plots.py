@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from affprobe.figures import figure_and_axes, new_figure, save_figure
+from affprobe.images import read_rgb
 from affprobe.taxonomy import AFFORDANCES
 from segmentation.palette import PALETTE
 from segmentation.published import M2F_AFF, M2F_AFF_MEAN
@@ -149,8 +150,6 @@ def plot_examples(
     ``axes`` is a grid of (examples x 4) axes (or a flat list, row-major).
     """
     from matplotlib.patches import Patch
-    from PIL import Image
-
     folder = Path(examples_dir)
     names = example_names(folder)[:max_examples]
     columns = len(EXAMPLE_COLUMNS)
@@ -167,8 +166,7 @@ def plot_examples(
             ax.axis("off")
             file = folder / f"{name}_{suffix}.png"
             if file.is_file():
-                with Image.open(file) as image:
-                    ax.imshow(np.asarray(image.convert("RGB")))
+                ax.imshow(read_rgb(file, exif=False))
             else:
                 ax.text(0.5, 0.5, "no normals", ha="center", va="center", transform=ax.transAxes)
             if r == 0:

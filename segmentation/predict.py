@@ -39,37 +39,32 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from affprobe.device import resolve_device
+from affprobe.images import read_depth_file, read_rgb
 from affprobe.io import write_json
-from affprobe.runfolder import mark_folder
+from affprobe.kinds import SEGMENT_PREDICT
+from affprobe.runfolder import mark_folder, output_folder
 from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES
 from affprobe.umd import KINECT_V1, UMD_HEIGHT, UMD_WIDTH, Intrinsics
+from segmentation.augment import crop_matrix, warp
+from segmentation.checkpoint import load_run
 from segmentation.collapse import collapse
-from segmentation.config import DEFAULT_TAU, PredictConfig, configure, frame_size
+from segmentation.config import PredictConfig, configure, frame_size
+from segmentation.contact_sheet import ContactSheet
+from segmentation.evaluate import write_label_png, write_rgb_png
 from segmentation.grasp import GraspPacket, grasp_packets, intrinsics_tuple
-from segmentation.outputs import PREDICT, open_output
-from segmentation.palette import PALETTE
+from segmentation.isolation import isolation_settings, load_isolator
+from segmentation.overlay import Prediction, render_overlay
+from segmentation.run_config import read_run_config
 
-#: Length of the drawn normal arrow, metres (when depth is known) or pixels (when not).
-ARROW_METRES = 0.05
-ARROW_PIXELS = 40.0
 #: File suffixes read as images when a folder is given.
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 #: What a prediction writes into its folder (removed when the folder is predicted into again).
 OUTPUT_PATTERNS = ("*_overlay.png", "*_labels.png", "*_packets.json", "*_isolated.png",
                    "contact_sheet_*.png")
-
-
-@dataclass
-class Prediction:
-    """Full-frame outputs of one image."""
-
-    probabilities: np.ndarray  # [7, H, W]
-    normals: np.ndarray | None  # [H, W, 3], 0 outside the window
-    labels: np.ndarray  # [H, W] uint8 (Eq. 3)
-    window: tuple[int, int, int]  # x0, y0, side of the square the network saw
-    fit: str = "crop"  # "crop" or "square"
 
 
 @dataclass
@@ -108,11 +103,6 @@ def predict_maps(
     ``fit="square"``: the largest centred square (``crop`` is not used), resized with
     antialiasing. ``device`` is where the model is (a ``torch.device`` or a name).
     """
-    import torch
-    import torch.nn.functional as F
-
-    from segmentation.augment import crop_matrix, warp
-
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an RGB image [H, W, 3], got shape {list(rgb.shape)}")
@@ -160,108 +150,11 @@ def predict_maps(
     return Prediction(full, full_normals, collapse(full), (x0, y0, crop), fit)
 
 
-def _project(point: np.ndarray, k: tuple[float, float, float, float]) -> tuple[float, float]:
-    fx, fy, cx, cy = k
-    return fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
-
-
-def render_overlay(
-    rgb: np.ndarray,
-    prediction: Prediction,
-    packets: list[GraspPacket],
-    intrinsics: tuple[float, float, float, float],
-    tau: float = DEFAULT_TAU,
-) -> np.ndarray:
-    """RGB uint8 overlay: the packets' masks (or all classes) and each normal as an arrow.
-
-    The arrow starts at the packet's pixel and ends at the projection of ``p + 5 cm * n``
-    (or 40 px along ``(n_x, n_y)`` when the point is unknown); a ring marks ``u_c``.
-    """
-    from PIL import Image, ImageDraw
-
-    out = np.asarray(rgb, dtype=np.float32).copy()
-    classes = [p.class_id for p in packets] or list(range(1, NUM_AFFORDANCES + 1))
-    for c in classes:
-        mask = prediction.probabilities[c - 1] > tau
-        if len(packets) != 1:
-            mask &= prediction.labels == c  # several classes: show the Eq. (3) map
-        out[mask] = 0.45 * out[mask] + 0.55 * np.array(PALETTE[c], np.float32)
-    x0, y0, crop = prediction.window
-    image = Image.fromarray(np.clip(out, 0, 255).astype(np.uint8))
-    draw = ImageDraw.Draw(image)
-    draw.rectangle([x0 - 0.5, y0 - 0.5, x0 + crop - 0.5, y0 + crop - 0.5], outline=(255, 255, 255))
-    scale = max(1.0, min(image.size) / 240.0)
-    for packet in packets:
-        if not packet.found or packet.pixel is None:
-            continue
-        u, v = packet.pixel
-        colour = PALETTE[packet.class_id]
-        if packet.normal is not None:
-            n = np.asarray(packet.normal)
-            if packet.point is not None:
-                end = _project(np.asarray(packet.point) + ARROW_METRES * n, intrinsics)
-            else:
-                end = (u + ARROW_PIXELS * scale * n[0], v + ARROW_PIXELS * scale * n[1])
-            _arrow(draw, (u, v), end, width=max(2, int(2 * scale)))
-        r = 4 * scale
-        draw.ellipse(
-            [u - r, v - r, u + r, v + r], outline=(255, 255, 255), width=max(1, int(scale))
-        )
-        draw.text((u + r + 2, v - r - 10), packet.task, fill=colour)
-    return np.asarray(image)
-
-
-def _arrow(draw: Any, start: tuple[float, float], end: tuple[float, float], width: int) -> None:
-    draw.line([start, end], fill=(255, 255, 255), width=width)
-    d = np.subtract(end, start)
-    length = float(np.hypot(*d))
-    if length < 1e-6:
-        return
-    d /= length
-    head = min(10.0, 0.4 * length) * width / 2
-    left = np.array(end) - head * d + 0.5 * head * np.array([-d[1], d[0]])
-    right = np.array(end) - head * d - 0.5 * head * np.array([-d[1], d[0]])
-    draw.polygon([tuple(end), tuple(left), tuple(right)], fill=(255, 255, 255))
-
-
 def default_intrinsics(height: int, width: int) -> Intrinsics:
     """Kinect v1 intrinsics, scaled to a frame that is not 640 x 480."""
     if (height, width) == (UMD_HEIGHT, UMD_WIDTH):
         return KINECT_V1
     return KINECT_V1.scaled(width / UMD_WIDTH, height / UMD_HEIGHT)
-
-
-def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
-    """Depth in metres from a uint16 millimetre PNG or a float ``.npy`` in metres."""
-    path = Path(path)
-    if path.suffix == ".npy":
-        if not path.is_file():
-            raise FileNotFoundError(f"missing depth file {path}")
-        depth = np.load(path, allow_pickle=False)
-        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
-            raise ValueError(
-                f"depth file {path}: expected float metres [H, W], got {depth.dtype} "
-                f"{list(depth.shape)}"
-            )
-        return np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-    from affprobe.umd import read_depth
-
-    return read_depth(path)
-
-
-def read_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """An image file as RGB uint8 [H, W, 3], turned upright by its EXIF orientation."""
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing file {path}")
-    try:
-        with Image.open(path) as image:
-            image.load()
-            return np.asarray(ImageOps.exif_transpose(image).convert("RGB"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, SyntaxError) as err:
-        raise ValueError(f"corrupt image {path}: {err}") from None
 
 
 def image_files(inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[Path]:
@@ -354,21 +247,19 @@ def iter_predictions(
     (:class:`PredictConfig` fields: ``tasks``, ``intrinsics``, ``tau``, ``fit``, ``isolation``,
     ``object_name``, ...) choose what is computed. The settings, the run folder, the depth and
     every image are checked before the output folder is opened (a corrupt image writes
-    nothing). With ``out_dir`` (opened with :func:`segmentation.outputs.open_output` before the
+    nothing). With ``out_dir`` (opened with :func:`affprobe.runfolder.output_folder` before the
     models load; earlier prediction outputs there are removed): per image ``<stem>_overlay.png``,
     ``<stem>_labels.png`` (Eq. 3 label ids, 8-bit), ``<stem>_packets.json`` and, isolated,
     ``<stem>_isolated.png``; ``contact_sheet_NN.png`` pages of ``sheet_rows`` images
     (:mod:`segmentation.contact_sheet`); ``run.json`` (kind ``segment predict``).
     """
-    from segmentation.checkpoint import read_run_config
-
     if settings.get("intrinsics") is not None:  # also an Intrinsics object or a 3x3 K
         settings["intrinsics"] = intrinsics_tuple(settings["intrinsics"])
     config = configure(PredictConfig, config, **settings)
     files = image_files(images)
     if depth is not None and len(files) != 1:
         raise ValueError(f"a depth map goes with a single image; {len(files)} images were given")
-    shapes = [read_image(path).shape[:2] for path in files]  # corrupt images, before any write
+    shapes = [read_rgb(path).shape[:2] for path in files]  # corrupt images, before any write
     depth_map = None
     if depth is not None:
         depth_map = read_depth_file(depth)
@@ -386,12 +277,9 @@ def _predictions(checkpoint: str | os.PathLike[str], files: list[Path],
                  depth: str | os.PathLike[str] | None, depth_map: np.ndarray | None,
                  out_dir: str | os.PathLike[str] | None,
                  config: PredictConfig) -> Iterator[PredictResult]:
-    from segmentation.checkpoint import load_run
-    from segmentation.contact_sheet import ContactSheet
-    from segmentation.isolation import isolation_settings, load_isolator
-
     device = resolve_device(config.device)
-    folder = contextlib.nullcontext() if out_dir is None else open_output(out_dir, PREDICT)
+    folder = (contextlib.nullcontext() if out_dir is None
+              else output_folder(out_dir, SEGMENT_PREDICT))
     with folder as out:
         model, train_config = load_run(checkpoint, device, config.weights)
         isolator = load_isolator(config.isolation, config.isolator, device)
@@ -404,7 +292,7 @@ def _predictions(checkpoint: str | os.PathLike[str], files: list[Path],
                    classes=list(AFFORDANCES))
             sheet = ContactSheet(out, config.sheet_rows) if config.sheet_rows else None
         for path in files:
-            rgb = read_image(path)
+            rgb = read_rgb(path)
             isolation = None if isolator is None else isolator(rgb, name=config.object_name)
             seen = rgb if isolation is None else isolation.image
             fit = resolve_fit(config.fit, rgb.shape[:2], frame_hw)
@@ -437,7 +325,7 @@ def _intrinsics(config: PredictConfig,
 
 def _start(out: Path, config: PredictConfig, **extra: Any) -> None:
     """Mark an (open) prediction folder and remove the outputs of an earlier prediction."""
-    mark_folder(out, PREDICT, config, **extra)
+    mark_folder(out, SEGMENT_PREDICT, config, **extra)
     for pattern in OUTPUT_PATTERNS:
         for path in out.glob(pattern):
             path.unlink(missing_ok=True)
@@ -447,8 +335,6 @@ def _write_files(result: PredictResult, rgb: np.ndarray, stem: str, out: Path,
                  tau: float) -> np.ndarray:
     """Write the overlay, the label map, the packets (and the isolated image) of one image,
     each atomically; return the overlay."""
-    from segmentation.evaluate import write_label_png, write_rgb_png
-
     overlay = render_overlay(rgb, result.prediction, result.packets, result.intrinsics, tau)
     result.files["overlay"] = write_rgb_png(out / f"{stem}_overlay.png", overlay)
     result.files["labels"] = write_label_png(out / f"{stem}_labels.png", result.prediction.labels)

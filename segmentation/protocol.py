@@ -1,9 +1,10 @@
 """The paper's segmentation protocol in one resumable call: ``segment run`` and ``segment demo``.
 
-``run_protocol(ProtocolConfig(data=..., out=...))`` trains the paper's five runs (the decoder at
-seeds 41/42/43 with normals; ``--no-normals`` and the DeepLabV3 control at seed 42, Sec. 5-6),
-evaluates each on the test split (and, with ``isolation``, seed 42 under each isolation regime,
-Tab. 5), and writes the report: Tab. 1-5, Fig. 2-4 and ``REPORT.md``. Layout of ``out``::
+``run_protocol(ProtocolConfig(data=..., out=...))`` (the settings and their :func:`plan` are
+:mod:`segmentation.plan`'s) trains the paper's five runs (the decoder at seeds 41/42/43 with
+normals; ``--no-normals`` and the DeepLabV3 control at seed 42, Sec. 5-6), evaluates each on
+the test split (and, with ``isolation``, seed 42 under each isolation regime, Tab. 5), and
+writes the report: Tab. 1-5, Fig. 2-4 and ``REPORT.md``. Layout of ``out``::
 
     out/run.json                kind "segment run": this ProtocolConfig and the plan
     out/evaluated.json          which weights each finished evaluation scored
@@ -38,169 +39,28 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
-from affprobe.config import int_list, nested, option, split_list
-from segmentation.config import (
-    ISOLATIONS,
-    EvalConfig,
-    IsolationConfig,
-    ReportConfig,
-    TrainConfig,
-)
-from segmentation.outputs import PROTOCOL, TRAIN
+from affprobe.io import cache_dir, read_json, sha256_json, write_json
+from affprobe.kinds import SEGMENT_RUN, SEGMENT_TRAIN
+from affprobe.runfolder import folder_kind, mark_folder, output_folder, read_run_record
+from affprobe.synth import render_dataset
+from segmentation.config import EvalConfig, IsolationConfig, ReportConfig, TrainConfig, weights_file
+from segmentation.epochs import current
+from segmentation.evaluate import evaluate_checkpoint
+from segmentation.plan import Evaluation, ProtocolConfig, Training, plan
+from segmentation.report import write_report
+from segmentation.run_config import changed_settings, read_run_config
+from segmentation.trainer import train
 
-#: The regimes of Tab. 5 (``none``, the raw image, is the headline itself).
-REGIMES = tuple(r for r in ISOLATIONS if r != "none")
-MAIN_LABEL = "Ours (multi-task, w/ normals)"
-NO_NORMALS_LABEL = "Ours (multi-task, w/o normals)"
-CONTROL_LABEL = "DeepLabV3 control"
+#: In ``out``: the weights and settings each finished evaluation scored (see :func:`_evaluate`).
 EVALUATED = "evaluated.json"
-
-
-@dataclass
-class ProtocolConfig:
-    """Everything ``segment run`` does; written into its ``run.json``.
-
-    ``train`` holds the settings shared by every training (``run_protocol`` sets each run's
-    ``data``, ``out``, ``seed``, ``arch`` and ``no_normals``), ``eval`` those of every
-    evaluation (the split is the test split), ``report`` those of the report.
-    """
-
-    data: str = option("", metavar="DIR", required=True,
-                       help="UMD-layout folder (real UMD or affprobe synthetic scenes)")
-    out: str = option("", metavar="DIR", required=True,
-                      help="the run folder: train/, eval/ and report/")
-    seeds: tuple[int, ...] = option((41, 42, 43), parse=int_list, metavar="S[,S]",
-                                    help="seeds of the main model (reported as mean ± std)")
-    ablation_seed: int = option(42, help="seed of the ablations (--no-normals, the DeepLabV3 "
-                                         "control) and of the isolation evaluations")
-    skip_ablations: bool = option(False, help="train and evaluate the main model's seeds only")
-    control_epochs: int | None = option(None, metavar="N",
-                                        help="epochs of the DeepLabV3 control (default: --epochs)")
-    isolation: tuple[str, ...] | None = option(
-        None, parse=split_list, metavar="REGIME[,REGIME]",
-        help=f"Tab. 5: also evaluate the seed-42 run with the object isolated, per regime "
-             f"({', '.join(REGIMES)}; the paper's table is all three)")
-    report_dir: str | None = option(None, metavar="DIR",
-                                    help="where the report goes (default: OUT/report)")
-    progress: bool = option(True, help="show progress bars")
-    train: TrainConfig = nested(TrainConfig, prefix="",
-                                exclude=("data", "out", "seed", "arch", "no_normals", "resume"))
-    eval: EvalConfig = nested(lambda: EvalConfig(batch_size=8, device="auto"), prefix="",
-                              exclude=("split", "isolation", "progress"))
-    report: ReportConfig = nested(ReportConfig, prefix="report-")
-
-    @property
-    def report_folder(self) -> Path:
-        return Path(self.report_dir) if self.report_dir else Path(self.out) / "report"
-
-    def validate(self) -> ProtocolConfig:
-        """Check every setting and every planned training's config; return ``self``."""
-        if not (self.data and self.out):
-            raise ValueError("data (--data, a UMD-layout folder) and out (--out, the run folder) "
-                             "are required")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds must be distinct and at least one, got {list(self.seeds)}")
-        unknown = sorted(set(self.isolation or ()) - set(REGIMES))
-        if unknown:
-            raise ValueError(f"unknown isolation regime {', '.join(unknown)}; expected some of "
-                             f"{', '.join(REGIMES)}")
-        if self.isolation and self.ablation_seed not in self.seeds:
-            raise ValueError(f"isolation evaluates the seed-{self.ablation_seed} run: include "
-                             f"{self.ablation_seed} in --seeds or choose --ablation-seed")
-        if self.control_epochs is not None and self.control_epochs < 1:
-            raise ValueError(f"control_epochs must be >= 1, got {self.control_epochs}")
-        if os.environ.get("WORLD_SIZE", "1") != "1":
-            raise ValueError("segment run trains its runs one after another in one process; "
-                             "run `segment train` under torchrun for DDP")
-        trainings, evaluations = plan(self)
-        for training in trainings:
-            training.config.validate()
-        for evaluation in evaluations:
-            evaluation.config.validate()
-        self.report.validate()
-        _check_isolation_models(self)
-        return self
-
-
-@dataclass(frozen=True)
-class Training:
-    """One planned training run: its folder name, report label and config."""
-
-    name: str
-    label: str
-    config: TrainConfig
-
-    @property
-    def folder(self) -> Path:
-        return Path(self.config.out)
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """One planned evaluation: of ``training``, on the test split, under ``config``."""
-
-    name: str
-    training: Training
-    config: EvalConfig
-    folder: Path
-
-
-def plan(config: ProtocolConfig) -> tuple[list[Training], list[Evaluation]]:
-    """The trainings and evaluations of ``config``, in the order they run."""
-    out = Path(config.out)
-
-    def training(name: str, label: str, seed: int, **settings) -> Training:
-        settings.setdefault("deeplab_weights", None)
-        run = dataclasses.replace(config.train, data=config.data, out=str(out / "train" / name),
-                                  seed=seed, resume=False, **settings)
-        return Training(name, label, run)
-
-    trainings = [training(f"seed{s}", MAIN_LABEL, s) for s in config.seeds]
-    s = config.ablation_seed
-    if not config.skip_ablations:
-        trainings.append(training(f"no-normals-seed{s}", NO_NORMALS_LABEL, s, no_normals=True))
-        trainings.append(training(
-            f"deeplabv3-seed{s}", CONTROL_LABEL, s, arch="deeplabv3", no_normals=True,
-            deeplab_weights=config.train.deeplab_weights,
-            epochs=config.control_epochs or config.train.epochs))
-    base = dataclasses.replace(config.eval, split="test", isolation="none",
-                               progress=config.progress)
-    evaluations = [Evaluation(t.name, t, base, out / "eval" / t.name) for t in trainings]
-    headline = next((t for t in trainings if t.name == f"seed{s}"), None)
-    for regime in config.isolation or ():
-        name = f"seed{s}-isolation-{regime}"
-        evaluations.append(Evaluation(name, headline, dataclasses.replace(base, isolation=regime),
-                                      out / "eval" / name))
-    return trainings, evaluations
-
-
-def _check_isolation_models(config: ProtocolConfig) -> None:
-    """The isolation checkpoints are found (offline) before any training starts."""
-    isolator = config.eval.isolator
-    if not config.isolation or isolator.allow_download:
-        return
-    from affprobe.checkpoints import resolve_checkpoint
-    from segmentation.config import DETECTORS, SEGMENTERS
-
-    resolve_checkpoint(SEGMENTERS.get(isolator.segmenter, isolator.segmenter),
-                       what="SAM segmenter", flag="--allow-download")
-    if set(config.isolation) - {"oracle"}:
-        resolve_checkpoint(DETECTORS.get(isolator.detector, isolator.detector),
-                           what="Grounding DINO detector", flag="--allow-download")
 
 
 def _finished(training: Training) -> bool:
     """True when ``training``'s folder holds the whole run; a run of other settings is refused."""
-    from affprobe.runfolder import folder_kind
-    from segmentation.checkpoint import read_run_config
-    from segmentation.epochs import current
-    from segmentation.trainer import changed_settings
-
     folder = training.folder
-    if not folder.is_dir() or folder_kind(folder) != TRAIN:
+    if not folder.is_dir() or folder_kind(folder) != SEGMENT_TRAIN:
         return False
     stored, info = read_run_config(folder)
     differ = changed_settings(stored, training.config)
@@ -214,9 +74,6 @@ def _finished(training: Training) -> bool:
 
 
 def _train(training: Training, progress: bool) -> None:
-    from affprobe.runfolder import read_run_record
-    from segmentation.trainer import train
-
     if _finished(training):
         print(f"{training.folder}: trained, skipped", flush=True)
         return
@@ -225,19 +82,14 @@ def _train(training: Training, progress: bool) -> None:
 
 
 def _weights_digest(evaluation: Evaluation) -> str:
-    from segmentation.epochs import BEST, LAST, current
-
     committed = current(evaluation.training.folder)
-    name = BEST if evaluation.config.weights == "best" else LAST
+    name = weights_file(evaluation.config.weights)
     return committed.sha256[name] if committed is not None else ""
 
 
 def _evaluate(evaluation: Evaluation, out: Path, data: str) -> None:
     """Evaluate unless the folder holds a finished evaluation of the same weights and settings
     (recorded in ``evaluated.json`` once its ``summary.json`` is written)."""
-    from affprobe.io import read_json, sha256_json, write_json
-    from segmentation.evaluate import evaluate_checkpoint
-
     record = out / EVALUATED
     done = read_json(record, fix=f"delete it; {out}'s evaluations are then redone") \
         if record.is_file() else {}
@@ -257,16 +109,12 @@ def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Pat
 
     ``progress`` overrides ``config.progress``.
     """
-    from affprobe.runfolder import mark_folder
-    from segmentation.outputs import open_output
-    from segmentation.report import write_report
-
     if progress is not None:
         config = dataclasses.replace(config, progress=progress)
     config.validate()
     trainings, evaluations = plan(config)
-    with open_output(config.out, PROTOCOL) as out:
-        mark_folder(out, PROTOCOL, config,
+    with output_folder(config.out, SEGMENT_RUN) as out:
+        mark_folder(out, SEGMENT_RUN, config,
                     trainings={t.name: str(t.folder) for t in trainings},
                     evaluations={e.name: str(e.folder) for e in evaluations},
                     report=str(config.report_folder))
@@ -298,15 +146,11 @@ DEMO_NOTE = ("Demo: the protocol on synthetic scenes with a random tiny DINOv2 b
 
 
 def _scenes_root() -> Path:
-    from affprobe.io import cache_dir, sha256_json
-
     return cache_dir() / f"segmentation-demo-scenes-{sha256_json(DEMO_SCENES)[:8]}"
 
 
 def demo_scenes(progress: bool = False) -> Path:
     """The demo's synthetic set in the cache, rendered on first use (``DEMO_SCENES``)."""
-    from affprobe.synth import render_dataset
-
     root = _scenes_root()
     if not (root / "run.json").is_file():
         try:
@@ -322,8 +166,6 @@ def demo_config(report_dir: str | os.PathLike[str] = "reports/segmentation-demo"
     """The demo: the tiny backbone under a narrow decoder, 112-pixel crops at 56, 10 epochs
     (2 for the DeepLabV3 control), on CPU. Its ``out`` is a cache folder named by a digest of
     the settings of its trainings and evaluations, so a changed setting trains anew."""
-    from affprobe.io import cache_dir, sha256_json
-
     train = TrainConfig(
         backbone="tiny", crop=112, size=56, epochs=10, batch_size=8, lr=2e-3,
         warmup_epochs=1.0, num_workers=0, device="cpu", normals_source="file", curves=False,

@@ -32,11 +32,11 @@ from typing import Any
 import numpy as np
 
 from affprobe.io import read_json, write_text
-from affprobe.runfolder import folder_kind, mark_folder
+from affprobe.kinds import SEGMENT_REPORT, SEGMENT_TRAIN
+from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from affprobe.tables import Table
 from affprobe.taxonomy import AFFORDANCES
 from segmentation.config import ReportConfig, configure
-from segmentation.outputs import REPORT, TRAIN, open_output
 from segmentation.plots import plot_curves, plot_examples, plot_per_class
 from segmentation.published import (
     M2F_AFF,
@@ -220,7 +220,8 @@ def training_runs(runs: Mapping[str, Sequence[EvalSource]]) -> dict[str, list[Pa
     for label, sources in runs.items():
         for source in sources:
             checkpoint = load_summary(source).get("checkpoint")
-            if checkpoint and Path(checkpoint).is_dir() and folder_kind(checkpoint) == TRAIN:
+            made = folder_kind(checkpoint) if checkpoint and Path(checkpoint).is_dir() else None
+            if made == SEGMENT_TRAIN:
                 found.setdefault(label, []).append(Path(checkpoint))
     return found
 
@@ -284,9 +285,9 @@ def write_report(
     folders = [_folder(d) for dirs in runs.values() for d in dirs]
     if examples_from is None:
         examples_from = next((d for d in folders if d and (d / "examples").is_dir()), None)
-    with open_output(out_dir, REPORT) as out:
+    with output_folder(out_dir, SEGMENT_REPORT) as out:
         written: dict[str, Path] = {"run.json": mark_folder(
-            out, REPORT, config,
+            out, SEGMENT_REPORT, config,
             runs={label: [str(_folder(d) or "(in memory)") for d in dirs]
                   for label, dirs in runs.items()},
             trainings={run.name: str(run.folder) for run in trained},

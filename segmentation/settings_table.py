@@ -19,6 +19,7 @@ from typing import Any
 
 from affprobe.tables import Table
 from segmentation.config import TrainConfig
+from segmentation.run_config import read_run_config
 
 
 @dataclass
@@ -39,8 +40,6 @@ class TrainingRun:
 def read_trainings(trainings: Mapping[str, Sequence[str | os.PathLike[str]]]
                    ) -> list[TrainingRun]:
     """Every run folder of ``label -> [run_dir, ...]``, read (a bad folder is named)."""
-    from segmentation.checkpoint import read_run_config
-
     runs = []
     for label, folders in trainings.items():
         for folder in folders:

@@ -11,10 +11,16 @@ Under ``torchrun --nproc_per_node N`` the loop runs DistributedDataParallel (NCC
 CPU). ``batch_size`` is the global batch (Tab. 1's 8), split over the processes, and every global
 batch holds the same frames whatever N; only rank 0 locks the folder and writes.
 
+A call runs as named steps over one :class:`RunState`: ``_build`` (the device, the seeded
+model, the datasets, the class weights, the optimizer), ``_restore`` (the committed epoch),
+``_start`` (the schedule, ``run.json``), ``_one_epoch`` for each epoch, ``_finish``.
+:func:`segmentation.run_config.resume_config` is the config that continues a run.
+
 Example (a seed fully determines a run on CPU: training ``seg_run``'s config again gives its
 weights):
 
-    >>> from segmentation.checkpoint import read_run_config
+    >>> import dataclasses
+    >>> from segmentation.run_config import read_run_config
     >>> config = dataclasses.replace(read_run_config(seg_run)[0], out=str(seg_out / "again"))
     >>> run_dir = train(config, progress=False)
     trained parameters: 11,406 (0.01M); frozen: 124,480; train 11 / val 4 frames; ...
@@ -30,26 +36,29 @@ weights):
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import errno
 import math
 import time
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
 
 from affprobe.device import resolve_device
 from affprobe.distributed import DistContext, init_distributed
 from affprobe.errors import AffprobeError, one_line
 from affprobe.io import run_info, write_json
-from affprobe.runfolder import RUN_FILE
+from affprobe.kinds import SEGMENT_TRAIN
+from affprobe.runfolder import RUN_FILE, output_folder
 from segmentation.checkpoint import (
     load_training_state,
     load_weights,
-    read_run_config,
     state_bytes,
     unwrap,
     weights_bytes,
@@ -70,12 +79,7 @@ from segmentation.epochs import (
 from segmentation.losses import AffordanceLoss, class_weights
 from segmentation.metrics import EpochMeter, read_rows, rows_text
 from segmentation.model import build_model, trained_parameter_count
-from segmentation.outputs import TRAIN, open_output
-
-#: Fields that may differ when resuming (they do not change what is trained; ``out`` moves
-#: with the folder).
-RESUMABLE_CHANGES = ("out", "epochs", "num_workers", "device", "resume", "allow_download",
-                     "normals_cache", "curves")
+from segmentation.run_config import changed_settings, read_run_config
 
 
 def global_batches(n: int, batch_size: int, seed: int, epoch: int, world: int) -> list[list[int]]:
@@ -101,8 +105,6 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 
 def _loader(dataset, batches: list[list[int]], config: TrainConfig, device: torch.device):
-    from torch.utils.data import DataLoader
-
     loader = DataLoader(
         dataset,
         batch_sampler=batches,
@@ -127,16 +129,6 @@ def _from_worker(err: Exception) -> Exception:
     except Exception:
         return err
     return plain if one_line(plain) is not None else err
-
-
-def changed_settings(stored: TrainConfig, config: TrainConfig) -> str:
-    """The settings that differ and change what is trained (not ``RESUMABLE_CHANGES``), as
-    ``"lr 0.001 -> 0.0001, ..."``; empty when a run of ``stored`` can continue as ``config``."""
-    return ", ".join(
-        f"{f.name} {getattr(stored, f.name)!r} -> {getattr(config, f.name)!r}"
-        for f in dataclasses.fields(TrainConfig)
-        if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(config, f.name)
-    )
 
 
 def _check_resume(config: TrainConfig, run_dir: Path) -> dict:
@@ -190,19 +182,6 @@ def _save_failed(err: OSError, run_dir: Path, epoch: int) -> AffprobeError:
                          f"--out {run_dir}`")
 
 
-def _on_main(ctx: DistContext, action, what: str):
-    """Run ``action`` on rank 0 only; if it fails, every rank stops (rank 0 with its error)."""
-    failure, result = None, None
-    if ctx.is_main:
-        try:
-            result = action()
-        except Exception as err:
-            failure = err
-    if not ctx.all_ok(failure is None):
-        raise failure or AffprobeError(f"rank 0 could not {what}; see its error")
-    return result
-
-
 def train(config: TrainConfig, progress: bool = True, stop_after: int | None = None) -> Path:
     """Train (or, with ``config.resume``, continue) a run; return the run folder.
 
@@ -221,10 +200,11 @@ def train(config: TrainConfig, progress: bool = True, stop_after: int | None = N
         with contextlib.ExitStack() as folder:
 
             def open_run() -> tuple[Committed | None, dict]:
-                folder.enter_context(open_output(run_dir, TRAIN))
+                folder.enter_context(output_folder(run_dir, SEGMENT_TRAIN))
                 return _open_run(config, run_dir)
 
-            opened = _on_main(ctx, open_run, f"open {run_dir}")
+            opened = ctx.on_main(open_run, f"open {run_dir}")
+            # The other ranks read the epoch rank 0 has just checked (on_main waits for it).
             committed, previous = opened if ctx.is_main else (current(run_dir), {})
             return _train(config, run_dir, ctx, progress and ctx.is_main, stop_after,
                           committed, previous)
@@ -232,10 +212,48 @@ def train(config: TrainConfig, progress: bool = True, stop_after: int | None = N
         ctx.close()
 
 
+@dataclass
+class RunState:
+    """What the steps of one :func:`train` call share: made by :func:`_build`, then restored
+    from the committed epoch, advanced epoch by epoch and finished."""
+
+    config: TrainConfig
+    run_dir: Path
+    ctx: DistContext
+    progress: bool  # bars and per-epoch lines (rank 0 only)
+    device: torch.device
+    model: nn.Module  # wrapped in DistributedDataParallel under torchrun
+    optimizer: torch.optim.Optimizer
+    loss_fn: AffordanceLoss
+    train_set: UMDSegmentationDataset
+    val_set: UMDSegmentationDataset
+    autocast: dict[str, Any]  # torch.autocast's arguments: bf16 on CUDA with --amp
+    info: dict[str, Any]  # what run.json records of this call
+    previous: dict[str, Any]  # the run.json of the run being resumed ({} otherwise)
+    steps_per_epoch: int = 0
+    warmup_steps: int = 0
+    total_steps: int = 0
+    start_epoch: int = 0
+    best: dict[str, float] = field(default_factory=lambda: {"val_loss": math.inf, "epoch": 0})
+    rows: list[dict] = field(default_factory=list)  # metrics.csv rows so far (rank 0 only)
+
+
 def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
            stop_after: int | None, committed: Committed | None, previous: dict) -> Path:
-    from tqdm.auto import tqdm
+    """Build, restore the committed epoch, record the start, train the epochs, finish."""
+    state = _build(config, run_dir, ctx, progress, previous)
+    _restore(state, committed)
+    _start(state)
+    last_epoch = config.epochs if stop_after is None else min(stop_after, config.epochs)
+    for epoch in range(state.start_epoch, last_epoch):
+        _one_epoch(state, epoch)
+    _finish(state, epochs_done=max(last_epoch, state.start_epoch))
+    return run_dir
 
+
+def _build(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
+           previous: dict) -> RunState:
+    """The seeded model on this rank's device, the datasets, the class weights, the optimizer."""
     if config.batch_size % ctx.world_size:
         raise ValueError(
             f"batch_size {config.batch_size} (global) is not divisible by the {ctx.world_size} "
@@ -244,20 +262,43 @@ def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
     device = resolve_device(config.device, ctx.local_rank)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-
-    torch.manual_seed(config.seed)
+    torch.manual_seed(config.seed)  # decides the initialisation (a resume restores the RNG)
     model = build_model(config)
     backbone = getattr(model, "backbone", None)
     if backbone is not None and hasattr(backbone, "check_size"):
         backbone.check_size(config.size, config.size)
     train_set = UMDSegmentationDataset(config.data, "train", config)
     val_set = UMDSegmentationDataset(config.data, "val", config)
-    if ctx.is_main:
-        positive, total = train_set.pixel_counts(progress=progress)
+    weights, counts = _class_weights(train_set, config, ctx, progress)
+    info = _describe(model, train_set, val_set, weights, counts, ctx, device)
+    model = _distribute(model, device, ctx)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    lambda_n, lambda_s = (0.0, 0.0) if config.no_normals else (config.lambda_n, config.lambda_s)
+    loss_fn = AffordanceLoss(weights, lambda_n, lambda_s, config.gamma).to(device)
+    autocast = dict(
+        device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and config.amp
+    )
+    return RunState(config, run_dir, ctx, progress, device, model, optimizer, loss_fn,
+                    train_set, val_set, autocast, info, previous)
+
+
+def _class_weights(train_set: UMDSegmentationDataset, config: TrainConfig, ctx: DistContext,
+                   progress: bool) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The class weights w_c (Eq. 12) from the training split's pixel counts, on every rank."""
+    if ctx.is_main:  # counts the labels (with a bar) and writes them to the cache
+        train_set.pixel_counts(progress=progress)
     ctx.barrier()
+    # Every rank now reads the counts from the cache rank 0 wrote, instead of counting again.
     positive, total = train_set.pixel_counts()
     weights = class_weights(positive, total, config.weight_cap)
+    return weights, {"positive": positive, "total": total}
 
+
+def _describe(model: nn.Module, train_set: UMDSegmentationDataset,
+              val_set: UMDSegmentationDataset, weights: torch.Tensor, counts: dict[str, Any],
+              ctx: DistContext, device: torch.device) -> dict[str, Any]:
+    """What ``run.json`` records of the model, the data and the processes (printed on rank 0)."""
     n_trained = trained_parameter_count(model)
     n_frozen = sum(p.numel() for p in model.parameters() if not p.requires_grad)
     if ctx.is_main:
@@ -267,6 +308,20 @@ def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
             f"world size {ctx.world_size}; device {device}",
             flush=True,
         )
+    return {
+        "trained_parameters": n_trained,
+        "frozen_parameters": n_frozen,
+        "class_weights": weights.tolist(),
+        "pixel_counts": counts,
+        "frames": {"train": len(train_set), "val": len(val_set)},
+        "world_size": ctx.world_size,
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+def _distribute(model: nn.Module, device: torch.device, ctx: DistContext) -> nn.Module:
+    """The model on ``device``; under torchrun wrapped in DDP (BatchNorm synchronised on GPUs)."""
     model = model.to(device)
     if ctx.is_distributed and device.type == "cuda":
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -274,119 +329,135 @@ def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
         model = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    lambda_n, lambda_s = (0.0, 0.0) if config.no_normals else (config.lambda_n, config.lambda_s)
-    loss_fn = AffordanceLoss(weights, lambda_n, lambda_s, config.gamma).to(device)
+    return model
 
-    start_epoch, best, rows = 0, {"val_loss": math.inf, "epoch": 0}, []
-    if committed is not None:
-        load_weights(model, committed.folder / LAST, config.arch)
-        start_epoch, best = load_training_state(committed.folder / STATE, optimizer)
-        rows = read_rows(committed.folder / METRICS) if ctx.is_main else []
 
-    steps_per_epoch = len(global_batches(len(train_set), config.batch_size, 0, 0, ctx.world_size))
-    if steps_per_epoch == 0:
-        raise ValueError(f"the training split has {len(train_set)} frames, too few for one batch")
-    total_steps = steps_per_epoch * config.epochs
-    warmup_steps = max(1, round(config.warmup_epochs * steps_per_epoch))
-    autocast = dict(
-        device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and config.amp
-    )
-    info = {
-        "trained_parameters": n_trained,
-        "frozen_parameters": n_frozen,
-        "class_weights": weights.tolist(),
-        "pixel_counts": {"positive": positive, "total": total},
-        "frames": {"train": len(train_set), "val": len(val_set)},
-        "world_size": ctx.world_size,
-        "device": str(device),
-        "torch_threads": torch.get_num_threads(),
-    }
-    stored_threads = previous.get("torch_threads", info["torch_threads"])
-    if ctx.is_main and device.type == "cpu" and stored_threads != info["torch_threads"]:
+def _restore(state: RunState, committed: Committed | None) -> None:
+    """Continue from the committed epoch: its weights, optimizer, RNG state, best and rows."""
+    if committed is None:
+        return
+    load_weights(state.model, committed.folder / LAST, state.config.arch)
+    # Also sets the torch RNG state: the epochs to come draw what an uninterrupted run would.
+    state.start_epoch, state.best = load_training_state(committed.folder / STATE,
+                                                        state.optimizer)
+    # Only rank 0 writes metrics.csv, so only it carries the rows.
+    state.rows = read_rows(committed.folder / METRICS) if state.ctx.is_main else []
+
+
+def _start(state: RunState) -> None:
+    """Lay out the learning-rate schedule and record this call in ``run.json`` (rank 0)."""
+    config, ctx, run_dir = state.config, state.ctx, state.run_dir
+    # Every epoch has as many batches (only their order is seeded): count epoch 0's.
+    state.steps_per_epoch = len(global_batches(len(state.train_set), config.batch_size, 0, 0,
+                                               ctx.world_size))
+    if state.steps_per_epoch == 0:
+        raise ValueError(f"the training split has {len(state.train_set)} frames, too few for "
+                         "one batch")
+    state.total_steps = state.steps_per_epoch * config.epochs
+    state.warmup_steps = max(1, round(config.warmup_epochs * state.steps_per_epoch))
+    threads = state.info["torch_threads"]
+    stored_threads = state.previous.get("torch_threads", threads)
+    if ctx.is_main and state.device.type == "cpu" and stored_threads != threads:
         print(f"note: {run_dir} was trained on {stored_threads} torch threads and continues on "
-              f"{info['torch_threads']}: the result matches an uninterrupted run to rounding, "
+              f"{threads}: the result matches an uninterrupted run to rounding, "
               "not bit for bit", flush=True)
-    _on_main(ctx, partial(_record, run_dir, config, previous, info),
-             f"write {run_dir / RUN_FILE}")
+    ctx.on_main(partial(_record, run_dir, config, state.previous, state.info),
+                f"write {run_dir / RUN_FILE}")
 
-    last_epoch = config.epochs if stop_after is None else min(stop_after, config.epochs)
-    for epoch in range(start_epoch, last_epoch):
-        started = time.time()
-        model.train()
-        train_set.set_epoch(epoch)
-        batches = [
-            np.array_split(b, ctx.world_size)[ctx.rank].tolist()
-            for b in global_batches(
-                len(train_set), config.batch_size, config.seed, epoch, ctx.world_size
-            )
-        ]
-        meter = EpochMeter(device)
-        bar = tqdm(
-            _loader(train_set, batches, config, device),
-            total=len(batches),
-            desc=f"epoch {epoch + 1}/{config.epochs}",
-            disable=not progress,
-            leave=False,
+
+def _one_epoch(state: RunState, epoch: int) -> None:
+    """Train and validate the (0-based) ``epoch``, then commit it (rank 0 writes)."""
+    started = time.time()
+    row = {"epoch": epoch + 1, **_train_pass(state, epoch)}
+    row.update(_validate(state))
+    row["seconds"] = round(time.time() - started, 2)
+    improved = row["val_loss"] < state.best["val_loss"]
+    if improved:
+        state.best = {"val_loss": row["val_loss"], "epoch": epoch + 1}
+    if state.ctx.is_main:
+        state.rows.append(row)
+    state.ctx.on_main(partial(_save_epoch, state.model, state.optimizer, state.run_dir,
+                              state.config, state.rows, epoch + 1, state.best, improved),
+                      f"save epoch {epoch + 1}")
+    if state.progress:
+        tqdm.write(
+            f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}"
+            f"  mIoU {row['val_miou']:.3f}  normal {row['val_normal_deg']:.1f} deg"
         )
-        for i, batch in enumerate(bar):
-            step = epoch * steps_per_epoch + i
-            lr = config.lr * lr_factor(step, warmup_steps, total_steps)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            batch = _to(batch, device)
-            with torch.autocast(**autocast):
-                outputs = model(batch["image"])
-            parts = loss_fn(outputs, batch)
-            optimizer.zero_grad(set_to_none=True)
-            parts["total"].backward()
-            optimizer.step()
-            meter.add_loss(parts, len(batch["image"]))
-            bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}")
-        meter.reduce(ctx)
-        row = {"epoch": epoch + 1, "lr": lr, **meter.row("train", False)}
-        row.update(_validate(model, val_set, config, device, ctx, loss_fn, autocast))
-        row["seconds"] = round(time.time() - started, 2)
-        improved = row["val_loss"] < best["val_loss"]
-        if improved:
-            best = {"val_loss": row["val_loss"], "epoch": epoch + 1}
-        if ctx.is_main:
-            rows.append(row)
-        _on_main(ctx, partial(_save_epoch, model, optimizer, run_dir, config, rows, epoch + 1,
-                              best, improved), f"save epoch {epoch + 1}")
-        if progress:
-            tqdm.write(
-                f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}"
-                f"  mIoU {row['val_miou']:.3f}  normal {row['val_normal_deg']:.1f} deg"
-            )
-    info.update(
-        best_epoch=best["epoch"],
-        best_val_loss=best["val_loss"],
-        epochs_done=max(last_epoch, start_epoch),
-        max_param_divergence=_max_divergence(model, ctx),
+
+
+def _train_pass(state: RunState, epoch: int) -> dict[str, float]:
+    """One pass over this rank's share of the epoch's global batches: the last learning rate
+    and the training losses (summed over the ranks)."""
+    config, ctx = state.config, state.ctx
+    state.model.train()
+    state.train_set.set_epoch(epoch)  # selects the epoch's augmentation draw
+    batches = [
+        np.array_split(b, ctx.world_size)[ctx.rank].tolist()
+        for b in global_batches(
+            len(state.train_set), config.batch_size, config.seed, epoch, ctx.world_size
+        )
+    ]
+    meter = EpochMeter(state.device)
+    bar = tqdm(
+        _loader(state.train_set, batches, config, state.device),
+        total=len(batches),
+        desc=f"epoch {epoch + 1}/{config.epochs}",
+        disable=not state.progress,
+        leave=False,
     )
-    _on_main(ctx, partial(_record, run_dir, config, previous, info, final=True),
-             f"write {run_dir / RUN_FILE}")
-    return run_dir
+    for i, batch in enumerate(bar):
+        lr, loss = _step(state, epoch * state.steps_per_epoch + i, batch, meter)
+        bar.set_postfix(loss=f"{loss:.3f}")
+    meter.reduce(ctx)
+    return {"lr": lr, **meter.row("train", False)}
 
 
-def _validate(model, dataset, config, device, ctx: DistContext, loss_fn,
-              autocast) -> dict[str, float]:
-    model.eval()
-    mine = list(range(ctx.rank, len(dataset), ctx.world_size))
+def _step(state: RunState, step: int, batch: dict, meter: EpochMeter) -> tuple[float, float]:
+    """One optimizer step at the scheduled learning rate; returns the rate and the loss."""
+    lr = state.config.lr * lr_factor(step, state.warmup_steps, state.total_steps)
+    for group in state.optimizer.param_groups:
+        group["lr"] = lr
+    batch = _to(batch, state.device)
+    with torch.autocast(**state.autocast):
+        outputs = state.model(batch["image"])
+    parts = state.loss_fn(outputs, batch)
+    state.optimizer.zero_grad(set_to_none=True)
+    parts["total"].backward()
+    state.optimizer.step()
+    meter.add_loss(parts, len(batch["image"]))
+    return lr, float(parts["total"].detach())
+
+
+def _validate(state: RunState) -> dict[str, float]:
+    """Losses, mIoU and normal error over the validation split, each rank scoring its share."""
+    config, ctx, device = state.config, state.ctx, state.device
+    state.model.eval()
+    mine = list(range(ctx.rank, len(state.val_set), ctx.world_size))
     per_rank = max(config.batch_size // ctx.world_size, 1)
     batches = [mine[i : i + per_rank] for i in range(0, len(mine), per_rank)]
     meter = EpochMeter(device)
     with torch.no_grad():
-        for batch in _loader(dataset, batches, config, device):
+        for batch in _loader(state.val_set, batches, config, device):
             batch = _to(batch, device)
-            with torch.autocast(**autocast):
-                outputs = unwrap(model)(batch["image"])
-            meter.add_loss(loss_fn(outputs, batch), len(batch["image"]))
+            with torch.autocast(**state.autocast):
+                outputs = unwrap(state.model)(batch["image"])
+            meter.add_loss(state.loss_fn(outputs, batch), len(batch["image"]))
             meter.add_predictions(outputs, batch)
     meter.reduce(ctx)
     return meter.row("val", True)
+
+
+def _finish(state: RunState, epochs_done: int) -> None:
+    """Add the best epoch, the epochs done and the DDP check to ``run.json`` (rank 0)."""
+    state.info.update(
+        best_epoch=state.best["epoch"],
+        best_val_loss=state.best["val_loss"],
+        epochs_done=epochs_done,
+        max_param_divergence=_max_divergence(state.model, state.ctx),
+    )
+    state.ctx.on_main(partial(_record, state.run_dir, state.config, state.previous, state.info,
+                              final=True), f"write {state.run_dir / RUN_FILE}")
 
 
 def _save_epoch(model, optimizer, run_dir: Path, config: TrainConfig, rows: list[dict],
@@ -406,7 +477,7 @@ def _record(run_dir: Path, config: TrainConfig, previous: dict, info: dict,
             final: bool = False) -> None:
     """Write ``run.json`` (rank 0): at the start of a call, and with the results at its end."""
     try:
-        write_json(run_dir / RUN_FILE, {**previous, **run_info(config, kind=TRAIN, **info)})
+        write_json(run_dir / RUN_FILE, {**previous, **run_info(config, kind=SEGMENT_TRAIN, **info)})
     except OSError as err:
         if not final:
             raise

@@ -16,7 +16,11 @@ The data flow, one module each:
   left-padded batches of whole inputs, with the prompt formats of
   :mod:`~probing.extract.formats`;
 * :mod:`~probing.extract.orchestrator` (:func:`extract_store`) ties them together, under
-  ``torchrun`` too, and assembles the store (:mod:`probing.store`) from the chunks.
+  ``torchrun`` too, and assembles the store (:mod:`probing.store`) from the chunks, as
+  :mod:`~probing.extract.config`'s :class:`~probing.extract.config.ExtractConfig` says.
+
+The engines' contract is :mod:`~probing.extract.protocol`: the ``Engine`` protocol both
+engines implement, their shared constructor, and the ``Unit`` of work they compute.
 
 Single queries (the router's input, :mod:`probing.router`) go through
 :mod:`~probing.extract.query`, which builds prompts exactly as the store does and stops the

@@ -9,9 +9,10 @@ each layer, and the language-model head never runs. The vision encoder runs once
 image token) once (:meth:`StateEngine.prefix`), and every text suffix that follows that image is
 batched on it (:meth:`StateEngine.suffixes`); text-only inputs are left-padded batches
 (:meth:`StateEngine.texts`). :class:`PrefixCacheEngine` runs it on units of work; every other
-model runs on :class:`probing.extract.generic.GenericEngine`. Both offer ``name``,
-``prompt_format``, ``lengths(keys)``, ``templates(conditions)``, ``compute(unit, dtype, tick)``
-and ``close()``.
+model runs on :class:`probing.extract.generic.GenericEngine`. Both implement
+:class:`probing.extract.protocol.Engine` (``name``, ``prompt_format``, ``lengths(keys)``,
+``templates(conditions)``, ``compute(unit, dtype, tick)``, ``close()``) and share its constructor
+(:class:`~probing.extract.protocol.EngineBase`).
 
 Example:
     >>> import torch
@@ -35,12 +36,13 @@ from typing import Any
 
 import numpy as np
 
-from probing.config import POOLS
 from probing.extract.generic import GenericEngine
 from probing.extract.inputs import Inputs
+from probing.extract.protocol import Engine, EngineBase, Unit
 from probing.models import LoadedModel
 from probing.samples import InputKey, render_templates
 from probing.transforms import ImageTransform
+from probing.vocab import check_pool
 
 
 class _LayerTap:
@@ -95,10 +97,8 @@ class StateEngine:
     """
 
     def __init__(self, loaded: LoadedModel, pool: str = "last"):
-        if pool not in POOLS:
-            raise ValueError(f"unknown pool {pool!r}; expected one of {', '.join(POOLS)}")
         self.loaded = loaded
-        self.pool = pool
+        self.pool = check_pool(pool)
         self.inner = loaded.model.model
         self.lm = self.inner.language_model
         self.device = loaded.device
@@ -216,9 +216,10 @@ class StateEngine:
         return self._pooled(ids, positions, mask, None)
 
 
-class PrefixCacheEngine:
+class PrefixCacheEngine(EngineBase):
     """The Qwen3-VL fast path on units of work: per image, the vision encoder and the prefix's
-    KV cache once, its suffixes batched on them; text-only inputs in left-padded batches."""
+    KV cache once, its suffixes batched on them; text-only inputs in left-padded batches.
+    Arguments as :class:`~probing.extract.protocol.EngineBase`'s."""
 
     prompt_format = "chat-template"
 
@@ -227,10 +228,9 @@ class PrefixCacheEngine:
         loaded: LoadedModel,
         pool: str,
         instructions: Mapping[str, Any],
-        image_transform: str | ImageTransform = "native",
+        image_transform: ImageTransform,
     ):
-        self.name = loaded.engine
-        self.loaded = loaded
+        super().__init__(loaded, pool, instructions, image_transform)
         self.inputs = Inputs(loaded, instructions, image_transform)
         self.engine = StateEngine(loaded, pool)
 
@@ -248,7 +248,7 @@ class PrefixCacheEngine:
     def templates(self, conditions: Sequence[str]) -> dict[str, str]:
         return render_templates(self.loaded.processor, conditions)
 
-    def compute(self, unit: Any, dtype: str, tick: Callable[[int], None]
+    def compute(self, unit: Unit, dtype: str, tick: Callable[[int], None]
                 ) -> tuple[list[InputKey], np.ndarray]:
         """The states of one unit of work as ``(keys, [n, L+1, d] array)``."""
         import torch
@@ -271,15 +271,11 @@ class PrefixCacheEngine:
         return keys, states
 
 
-#: What :func:`make_engine` returns.
-Engine = PrefixCacheEngine | GenericEngine
-
-
 def make_engine(
     loaded: LoadedModel,
     pool: str,
     instructions: Mapping[str, Any],
-    image_transform: str | ImageTransform = "native",
+    image_transform: ImageTransform,
 ) -> Engine:
     """The engine of a loaded model: the prefix-cache fast path for Qwen3-VL, else the generic
     one (:attr:`probing.models.LoadedModel.engine`)."""

@@ -24,7 +24,9 @@ would see it; the batch is then assembled here:
 
 Example:
     >>> from probing.samples import InputKey
-    >>> engine = GenericEngine(tiny_loaded, "last", {i.id: i for i in tiny_instructions})
+    >>> from probing.transforms import PRESETS
+    >>> engine = GenericEngine(tiny_loaded, "last", {i.id: i for i in tiny_instructions},
+    ...                        PRESETS["native"])
     >>> keys = [InputKey("", i.id) for i in tiny_instructions[:3]]
     >>> engine.states(keys).shape                     # [batch, L+1, d], float32
     torch.Size([3, 5, 64])
@@ -38,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from probing.config import POOLS
+from affprobe.images import open_rgb
 from probing.extract.formats import prompt_format
-from probing.extract.inputs import load_image
+from probing.extract.protocol import EngineBase, Unit
 from probing.models import LoadedModel
 from probing.samples import InputKey
 from probing.transforms import ImageTransform, apply_image_transform
@@ -53,37 +55,18 @@ FIRST_POSITION: dict[str, int] = {"paligemma": 1}
 _DROPPED = ("labels",)
 
 
-def condition_of(key: InputKey) -> str:
-    """The condition whose prompt an input uses (``mismatched`` writes as ``full``)."""
-    if not key.image:
-        return "instruction_only"
-    return "full" if key.instruction else "image_only"
-
-
-class GenericEngine:
-    """Pooled states ``[B, L+1, d]`` (float32) of batches of inputs of a loaded model.
-
-    Args:
-        loaded: a model from :func:`probing.models.load_model` (any supported kind).
-        pool: ``"last"`` or ``"mean"``.
-        instructions: instruction id -> instruction (``.text``).
-        image_transform: applied to every image before the processor sees it.
-    """
+class GenericEngine(EngineBase):
+    """Pooled states ``[B, L+1, d]`` (float32) of batches of inputs of a loaded model (any
+    supported kind); arguments as :class:`~probing.extract.protocol.EngineBase`'s."""
 
     def __init__(
         self,
         loaded: LoadedModel,
         pool: str,
         instructions: Mapping[str, Any],
-        image_transform: str | ImageTransform = "native",
+        image_transform: ImageTransform,
     ):
-        if pool not in POOLS:
-            raise ValueError(f"unknown pool {pool!r}; expected one of {', '.join(POOLS)}")
-        self.loaded = loaded
-        self.pool = pool
-        self.instructions = instructions
-        self.image_transform = image_transform
-        self.name = loaded.engine
+        super().__init__(loaded, pool, instructions, image_transform)
         self.format = prompt_format(loaded)
         self.prompt_format = self.format.name
         model = loaded.model
@@ -97,12 +80,9 @@ class GenericEngine:
         self.pad_id = int(pad if pad is not None else tokenizer.eos_token_id or 0)
         self._image: tuple[str, Any] = ("", None)
 
-    def close(self) -> None:
-        """Nothing to release (the engine holds no hooks)."""
-
     def prompt(self, key: InputKey) -> str:
         text = self.instructions[key.instruction].text if key.instruction else None
-        return self.format.render(self.loaded, condition_of(key), text)
+        return self.format.render(self.loaded, key.condition, text)
 
     def templates(self, conditions: Sequence[str]) -> dict[str, str]:
         """The manifest's ``templates``: each condition's text in the model's prompt format."""
@@ -115,7 +95,7 @@ class GenericEngine:
 
     def _load(self, path: str) -> Any:
         if self._image[0] != path:
-            image = apply_image_transform(load_image(path), self.image_transform)
+            image = apply_image_transform(open_rgb(path, exif=False), self.image_transform)
             self._image = (path, image)
         return self._image[1]
 
@@ -184,10 +164,9 @@ class GenericEngine:
         reduce = self._pool(batch["attention_mask"])
         return torch.stack([reduce(h) for h in hidden], dim=1)
 
-    def compute(self, unit: Any, dtype: str, tick: Callable[[int], None]
+    def compute(self, unit: Unit, dtype: str, tick: Callable[[int], None]
                 ) -> tuple[list[InputKey], np.ndarray]:
-        """The states of one unit of work (:class:`probing.extract.plan.Unit`), batch by
-        batch, as ``(keys, [n, L+1, d] array)``."""
+        """The states of one unit of work, batch by batch, as ``(keys, [n, L+1, d] array)``."""
         import torch
 
         keys: list[InputKey] = []

@@ -1,6 +1,6 @@
 """Inputs: images, prompts rendered and tokenized the way the processor does, 3-D positions.
 
-Every image goes through the run's image transform first (``native`` by default:
+Every image goes through the run's image transform first (which the caller names:
 :func:`probing.transforms.apply_image_transform`). Every input showing an image is split into the
 image prefix (every token up to the last image token, shared by all inputs of that image) and
 a text suffix, each with its M-RoPE positions sliced from the full sequence's. The token ids and
@@ -9,9 +9,10 @@ pixels are checked once per run against the processor's own.
 Example:
     >>> from probing.samples import InputKey
     >>> image = str(tiny_images["bowl"][0])
-    >>> load_image(image).size
+    >>> open_rgb(image, exif=False).size
     (640, 480)
-    >>> inputs = Inputs(tiny_loaded, {i.id: i for i in tiny_instructions})
+    >>> from probing.transforms import PRESETS
+    >>> inputs = Inputs(tiny_loaded, {i.id: i for i in tiny_instructions}, PRESETS["native"])
     >>> key = InputKey(image, tiny_instructions[0].id)                  # a bowl instruction
     >>> prepared = inputs.image_inputs(image, [key])
     >>> int((prepared.prefix_ids == inputs.image_token_id).sum())      # 640x480: 48 tokens
@@ -26,27 +27,12 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from affprobe.images import open_rgb
 from probing.models import LoadedModel
 from probing.samples import InputKey, render_prompt
-from probing.transforms import ImageTransform, apply_image_transform, parse_image_transform
-
-
-def load_image(path: str | os.PathLike[str]) -> Any:
-    """Open an image as RGB, with an error naming the file when it is missing or unreadable."""
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"image file {path} not found")
-    try:
-        with Image.open(path) as image:
-            image.load()
-            return image.convert("RGB")
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
-        raise ValueError(f"image file {path} is corrupt or not an image ({err})") from None
+from probing.transforms import ImageTransform, apply_image_transform
 
 
 @dataclass
@@ -62,17 +48,14 @@ class ImageInputs:
 
 class Inputs:
     """Renders prompts and tokenizes them the way the processor does; images go through
-    ``image_transform`` (a name, ``HxW`` or an :class:`~probing.transforms.ImageTransform`)
-    first."""
+    ``image_transform`` first."""
 
     def __init__(
         self,
         loaded: LoadedModel,
         instructions: Mapping[str, Any],
-        image_transform: str | ImageTransform = "native",
+        image_transform: ImageTransform,
     ):
-        if isinstance(image_transform, str):
-            image_transform = parse_image_transform(image_transform)
         self.image_transform = image_transform
         self.processor = loaded.processor
         self.tokenizer = loaded.processor.tokenizer
@@ -85,9 +68,7 @@ class Inputs:
 
     def _prompt(self, key: InputKey) -> str:
         text = self.instructions[key.instruction].text if key.instruction else None
-        if not key.image:
-            return render_prompt(self.processor, "instruction_only", text)
-        return render_prompt(self.processor, "full" if text is not None else "image_only", text)
+        return render_prompt(self.processor, key.condition, text)
 
     def _ids(self, texts: list[str]) -> list[list[int]]:
         return self.tokenizer(texts)["input_ids"] if texts else []
@@ -109,7 +90,7 @@ class Inputs:
         """Process one image and split each of its inputs into the shared prefix and a suffix."""
         import torch
 
-        image = apply_image_transform(load_image(path), self.image_transform)
+        image = apply_image_transform(open_rgb(path, exif=False), self.image_transform)
         pixels = self.processor.image_processor(images=[image], return_tensors="pt")
         grid = pixels["image_grid_thw"]
         count = int(grid[0].prod()) // self.merge**2
@@ -154,4 +135,4 @@ class Inputs:
 def check_images(paths: Sequence[str | os.PathLike[str]]) -> None:
     """Open every image once, so a missing or corrupt file fails before any model loads."""
     for path in paths:
-        load_image(path)
+        open_rgb(path, exif=False)  # pixels as stored: extraction applies no EXIF turn

@@ -20,24 +20,23 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import os
 import shutil
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from affprobe.device import default_threads, torch_threads
-from affprobe.distributed import DistContext, init_distributed
-from affprobe.errors import AffprobeError
+from affprobe.device import default_threads, torch_threads, uses_cuda
+from affprobe.distributed import DistContext, env_world_size, init_distributed
 from affprobe.io import read_json, write_json
+from affprobe.kinds import PROBE_EXTRACT
 from affprobe.runfolder import folder_kind, mark_folder, output_folder
-from probing.config import ExtractConfig
-from probing.extract.engine import Engine, make_engine
+from probing.extract.config import ExtractConfig
+from probing.extract.engine import make_engine
 from probing.extract.inputs import check_images
 from probing.extract.plan import (
     PARTIAL_DIR,
-    Unit,
     assemble,
     check_existing,
     chunk_path,
@@ -47,6 +46,7 @@ from probing.extract.plan import (
     remove_leftovers,
     store_manifest,
 )
+from probing.extract.protocol import Engine, Unit
 from probing.models import (
     LoadedModel,
     ResolvedModel,
@@ -66,7 +66,6 @@ from probing.store import (
     FILES_KEY,
     INDEX_FILE,
     MANIFEST_FILE,
-    STORE_KIND,
     Store,
     file_record,
     open_store,
@@ -87,7 +86,7 @@ def extract_store(
     """Extract the states of every layer for every sample under ``config.conditions``.
 
     A model's defaults fill the settings left unset (``conditions``, ``pool``:
-    :meth:`~probing.config.ExtractConfig.for_kind`); the Qwen3-VL fast path or the generic
+    :meth:`~probing.extract.config.ExtractConfig.for_kind`); the Qwen3-VL fast path or the generic
     engine runs it (:func:`~probing.extract.engine.make_engine`). The model's files, the
     settings and the images are checked first; then the store folder is
     opened (:func:`affprobe.runfolder.output_folder`: it must be new, empty or a ``probe
@@ -115,7 +114,7 @@ def extract_store(
     picked = pick_image_set(config.images if images is None else images, config.per_category)
     protocol = build_protocol(instructions, picked, config.conditions)
     check_images(protocol.image_paths)
-    use_cuda = config.device.startswith("cuda") or (config.device == "auto" and _cuda_available())
+    use_cuda = uses_cuda(config.device)
     ctx = init_distributed(use_cuda)
     record = dataclasses.replace(
         config,
@@ -128,28 +127,37 @@ def extract_store(
         with contextlib.ExitStack() as folder:
 
             def open_folder() -> None:
-                folder.enter_context(output_folder(out, STORE_KIND))
+                folder.enter_context(output_folder(out, PROBE_EXTRACT))
                 if folder_kind(out) is None:  # a new store is recognisable from the start
-                    mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
+                    mark_folder(out, PROBE_EXTRACT, record, world_size=ctx.world_size)
 
-            _on_main(ctx, open_folder, f"opening {out}")
+            ctx.on_main(open_folder, f"opening {out}")
             return _extract(config, record, out, ctx, protocol, resolved, transform, progress)
     finally:
         ctx.close()
 
 
-def _on_main(ctx: DistContext, step: Callable[[], None], what: str) -> None:
-    """Run ``step`` on rank 0 alone; then every rank raises if it failed (rank 0 its error)."""
-    failure = None
-    if ctx.is_main:
-        try:
-            step()
-        except Exception as err:  # shared with the other ranks, then raised unchanged
-            failure = err
-    if not ctx.all_ok(failure is None):
-        if failure is not None:
-            raise failure
-        raise AffprobeError(f"{what} failed on rank 0; see its error")
+@dataclass
+class _Run:
+    """What the steps of one extraction share: its settings, folder, ranks, model, engine and
+    image transform, then what :func:`_plan` finds and decides."""
+
+    config: ExtractConfig
+    record: ExtractConfig
+    out: Path
+    ctx: DistContext
+    protocol: SampleProtocol
+    loaded: LoadedModel
+    engine: Engine
+    transform: ImageTransform
+    manifest: dict[str, Any] = field(default_factory=dict)
+    existing: list[str] = field(default_factory=list)  # complete condition files in the folder
+    todo: list[str] = field(default_factory=list)  # the conditions this run computes
+    units: list[Unit] = field(default_factory=list)
+
+    @property
+    def partial(self) -> Path:
+        return self.out / PARTIAL_DIR
 
 
 def _extract(
@@ -162,6 +170,7 @@ def _extract(
     transform: ImageTransform,
     progress: bool,
 ) -> Store:
+    """Load the model and its engine, then run the steps (the engine released at the end)."""
     loaded = load_model(
         resolved,
         dtype=config.dtype,
@@ -173,66 +182,72 @@ def _extract(
     )
     engine = make_engine(loaded, config.pool, protocol.by_id, transform)
     try:
-        return _extract_with(config, record, out, ctx, protocol, loaded, engine, transform,
-                             progress)
+        run = _Run(config, record, out, ctx, protocol, loaded, engine, transform)
+        return _extract_with(run, progress)
     finally:
         engine.close()
 
 
-def _extract_with(
-    config: ExtractConfig,
-    record: ExtractConfig,
-    out: Path,
-    ctx: DistContext,
-    protocol: SampleProtocol,
-    loaded: LoadedModel,
-    engine: Engine,
-    transform: ImageTransform,
-    progress: bool,
-) -> Store:
-    manifest = store_manifest(loaded, protocol, config.pool, transform, engine=engine)
-    existing = check_existing(out, manifest)
-    todo = [c for c in protocol.conditions if c not in existing or not config.resume]
-    units = plan_inputs(engine, protocol.inputs(todo), config.batch_size) if todo else []
-    partial = out / PARTIAL_DIR
-    ctx.barrier()  # every rank has read the folder's records
+def _extract_with(run: _Run, progress: bool) -> Store:
+    """Plan, prepare the folder, compute every rank's share, assemble: the steps in order."""
+    _plan(run)
+    run.ctx.barrier()  # every rank has read the folder's records before rank 0 changes them
+    run.ctx.on_main(lambda: _prepare(run), "preparing the store folder")
+    if run.todo:
+        _compute(run, progress)
+        run.ctx.on_main(lambda: _finish(run), "assembling the store")
+    return open_store(run.out)
 
-    def prepare() -> None:
-        remove_leftovers(out, existing)
-        if todo:
-            plan = plan_record(manifest, todo, config.batch_size, units)
-            prepare_partial(partial, plan, config.resume)
 
-    _on_main(ctx, prepare, "preparing the store folder")
-    if not todo:
-        return open_store(out)
+def _plan(run: _Run) -> None:
+    """The manifest, the conditions already stored, those to compute and their units."""
+    config = run.config
+    run.manifest = store_manifest(run.loaded, run.protocol, config.pool, run.transform,
+                                  engine=run.engine)
+    run.existing = check_existing(run.out, run.manifest)
+    run.todo = [c for c in run.protocol.conditions if c not in run.existing or not config.resume]
+    if run.todo:
+        run.units = plan_inputs(run.engine, run.protocol.inputs(run.todo), config.batch_size)
 
-    mine = [u for i, u in enumerate(units) if i % ctx.world_size == ctx.rank]
-    threads = config.threads
+
+def _prepare(run: _Run) -> None:
+    """Rank 0: remove what a killed run left, and write (or check) the partial run's plan."""
+    remove_leftovers(run.out, run.existing)
+    if run.todo:
+        plan = plan_record(run.manifest, run.todo, run.config.batch_size, run.units)
+        prepare_partial(run.partial, plan, run.config.resume)
+
+
+def _compute(run: _Run, progress: bool) -> None:
+    """Every rank computes its share of the units (every ``world_size``-th) into chunk files."""
+    ctx, loaded = run.ctx, run.loaded
+    mine = [u for i, u in enumerate(run.units) if i % ctx.world_size == ctx.rank]
+    threads = run.config.threads
     if threads is None:
         threads = default_threads(loaded.device, loaded.hidden_size)
     with torch_threads(threads):
         show = progress and ctx.is_main
-        ok = _run_units(loaded.name, engine, mine, partial, manifest["dtype"], show)
+        ok = _run_units(loaded.name, run.engine, mine, run.partial, run.manifest["dtype"], show)
     if not ctx.all_ok(ok):
         raise RuntimeError("extraction failed on another rank; see its error")
 
-    def finish() -> None:
-        shape = (loaded.num_layers, loaded.hidden_size)
-        files = _kept_records(out, [c for c in existing if c not in todo])
-        files.update(assemble(out, partial, units, protocol.samples, todo, shape,
-                              manifest["dtype"]))
-        files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(protocol.samples))
-        mark_folder(out, STORE_KIND, record, world_size=ctx.world_size)
-        manifest["conditions"] = ordered_conditions([*existing, *todo])
-        manifest["templates"] = engine.templates(manifest["conditions"])
-        manifest[FILES_KEY] = {name: files[name] for name in sorted(files)}
-        manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        write_json(out / MANIFEST_FILE, manifest)  # the store is complete from here on
-        shutil.rmtree(partial)
 
-    _on_main(ctx, finish, "assembling the store")
-    return open_store(out)
+def _finish(run: _Run) -> None:
+    """Rank 0: the condition files from the chunks (every rank's), the index, ``run.json``, and
+    the manifest last: the store is complete once it is written."""
+    out, manifest, existing, todo = run.out, run.manifest, run.existing, run.todo
+    shape = (run.loaded.num_layers, run.loaded.hidden_size)
+    files = _kept_records(out, [c for c in existing if c not in todo])
+    files.update(assemble(out, run.partial, run.units, run.protocol.samples, todo, shape,
+                          manifest["dtype"]))
+    files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(run.protocol.samples))
+    mark_folder(out, PROBE_EXTRACT, run.record, world_size=run.ctx.world_size)
+    manifest["conditions"] = ordered_conditions([*existing, *todo])
+    manifest["templates"] = run.engine.templates(manifest["conditions"])
+    manifest[FILES_KEY] = {name: files[name] for name in sorted(files)}
+    manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    write_json(out / MANIFEST_FILE, manifest)  # the store is complete from here on
+    shutil.rmtree(run.partial)
 
 
 def _kept_records(out: Path, conditions: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -242,12 +257,6 @@ def _kept_records(out: Path, conditions: Sequence[str]) -> dict[str, dict[str, A
     recorded = read_json(out / MANIFEST_FILE).get(FILES_KEY) or {}
     names = [f"{c}.safetensors" for c in conditions]
     return {name: recorded.get(name) or file_record(out / name) for name in names}
-
-
-def _cuda_available() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
 
 
 def _run_units(
@@ -275,7 +284,7 @@ def _run_units(
             metadata = {"keys": json.dumps([list(k) for k in keys])}
             write_states(chunk_path(partial, unit), [states], states.shape, dtype, metadata)
     except Exception:
-        if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        if env_world_size() <= 1:  # alone: raise; else print, and all_ok stops every rank
             raise
         import traceback
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,8 @@ import numpy as np
 
 from affprobe.io import library_versions, read_json, sha256_json, write_json
 from affprobe.runfolder import remove_temporaries
+from affprobe.umd import image_set_hash
+from probing.extract.protocol import Engine, Unit
 from probing.models import LoadedModel
 from probing.samples import (
     InputKey,
@@ -43,7 +44,8 @@ from probing.samples import (
     mismatch_map,
 )
 from probing.store import MANIFEST_FILE, memmap_states, read_metadata, write_states
-from probing.transforms import PRESETS, ImageTransform
+from probing.transforms import ImageTransform
+from prompts import prompt_set_hash
 
 LAYER_CONVENTION = (
     "hidden_states: 0 = token embeddings (image features scattered in), "
@@ -74,19 +76,6 @@ COMPATIBILITY_KEYS: tuple[str, ...] = (
 )
 
 
-@dataclass(frozen=True)
-class Unit:
-    """One unit of work: an image with all its suffixes (in batches), or one text batch."""
-
-    uid: str
-    image: str | None
-    batches: tuple[tuple[InputKey, ...], ...]
-
-    @property
-    def size(self) -> int:
-        return sum(len(b) for b in self.batches)
-
-
 def _chunked(keys: Sequence[InputKey], size: int) -> tuple[tuple[InputKey, ...], ...]:
     return tuple(tuple(keys[i : i + size]) for i in range(0, len(keys), size))
 
@@ -111,7 +100,7 @@ def plan_units(
     return units
 
 
-def plan_inputs(engine: Any, keys: Sequence[InputKey], batch_size: int) -> list[Unit]:
+def plan_inputs(engine: Engine, keys: Sequence[InputKey], batch_size: int) -> list[Unit]:
     """The units computing every input of ``keys`` once, batched by the token lengths the
     engine (:func:`probing.extract.engine.make_engine`) gives them."""
     return plan_units(keys, dict(zip(keys, engine.lengths(keys), strict=True)), batch_size)
@@ -128,16 +117,13 @@ def store_manifest(
     loaded: LoadedModel,
     protocol: SampleProtocol,
     pool: str,
-    image_transform: ImageTransform = PRESETS["native"],
+    image_transform: ImageTransform,
     *,
-    engine: Any,
+    engine: Engine,
 ) -> dict[str, Any]:
     """The store's manifest (``files`` and ``created`` are filled when the store is complete);
     ``engine`` (:func:`probing.extract.engine.make_engine`) gives the path taken, the prompt
     format and the templates."""
-    from affprobe.umd import image_set_hash
-    from prompts import prompt_set_hash
-
     categories = sorted({s.instruction.object for s in protocol.samples})
     return {
         "model": loaded.name,

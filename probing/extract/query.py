@@ -16,7 +16,8 @@ instructions share an image); the states agree with the store's rows to float ro
 Example:
     >>> image = tiny_images["mug"][0]
     >>> states = query_states(tiny_loaded, [(image, "Bring me a hot drink."),
-    ...                                     (None, "Bring me a hot drink.")], layer=2)
+    ...                                     (None, "Bring me a hot drink.")], layer=2,
+    ...                       image_transform="native")
     >>> states.shape, states.dtype                    # [queries, d]
     ((2, 64), dtype('float32'))
 """
@@ -29,33 +30,24 @@ from typing import Any
 
 import numpy as np
 
-from probing.config import POOLS
+from affprobe.images import open_rgb
 from probing.extract.early_exit import decoder_stack, run_to_layer
 from probing.extract.formats import prompt_format
 from probing.extract.generic import GenericEngine
-from probing.extract.inputs import load_image
 from probing.families import VISION_KINDS
 from probing.models import LoadedModel
+from probing.samples import input_condition
 from probing.transforms import ImageTransform, apply_image_transform, parse_image_transform
+from probing.vocab import check_pool
 
 #: A query: an image (a path, a PIL image, or None) and an instruction (or None).
 Query = tuple[Any, str | None]
 _DROPPED = ("labels",)
 
 
-def query_condition(image: Any, instruction: str | None) -> str:
-    """The store condition a query's input is: ``full``, ``instruction_only`` or
-    ``image_only``."""
-    if image is None and instruction is None:
-        raise ValueError("a query needs an image, an instruction, or both")
-    if image is None:
-        return "instruction_only"
-    return "full" if instruction is not None else "image_only"
-
-
 def _image(image: Any, transform: ImageTransform) -> Any:
     if isinstance(image, (str, os.PathLike)):
-        image = load_image(image)
+        image = open_rgb(image, exif=False)
     elif hasattr(image, "convert"):
         image = image.convert("RGB")
     else:
@@ -68,7 +60,8 @@ def query_states(
     queries: Sequence[Query],
     layer: int,
     pool: str = "last",
-    image_transform: str | ImageTransform = "native",
+    *,
+    image_transform: str | ImageTransform,
     batch_size: int = 8,
 ) -> np.ndarray:
     """The pooled state ``hidden_states[layer]`` of each query, ``[N, d]`` float32, in order.
@@ -78,15 +71,14 @@ def query_states(
         queries: ``(image, instruction)`` pairs (see the module's description).
         layer: the ``hidden_states`` index to stop at (0 = embeddings).
         pool: ``"last"`` (the last prompt token) or ``"mean"`` (the mean over its tokens).
-        image_transform: what every image goes through first, as the store's
-            (:mod:`probing.transforms`).
+        image_transform: what every image goes through first, as the store's (a name or an
+            :class:`~probing.transforms.ImageTransform`; required, as a router records it).
         batch_size: queries per forward pass (queries with and without an image go in
             separate batches).
     """
     import torch
 
-    if pool not in POOLS:
-        raise ValueError(f"unknown pool {pool!r}; expected one of {', '.join(POOLS)}")
+    check_pool(pool)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not 0 <= layer < loaded.num_layers:
@@ -94,7 +86,8 @@ def query_states(
                          f"0..{loaded.num_layers - 1}")
     if isinstance(image_transform, str):
         image_transform = parse_image_transform(image_transform)
-    conditions = [query_condition(image, text) for image, text in queries]
+    # None, not falsiness, marks a missing part: an empty instruction is still text
+    conditions = [input_condition(image is not None, text is not None) for image, text in queries]
     if loaded.kind not in VISION_KINDS and any(c != "instruction_only" for c in conditions):
         raise ValueError(f"model {loaded.name!r} is text-only ({loaded.kind}): its queries take "
                          "no image")

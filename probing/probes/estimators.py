@@ -20,9 +20,9 @@ from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from affprobe.device import resolve_device
-from probing.config import LinearSettings, MLPSettings
 from probing.probes.linear import LinearStack, fit_linear_stack
 from probing.probes.mlp import MLPStack, fit_mlp_stack
+from probing.probes.settings import LinearSettings, MLPSettings
 
 Tensor = torch.Tensor
 
@@ -89,9 +89,7 @@ class LinearProbe(_ProbeBase):
             torch.from_numpy(encoded).to(dev),
             torch.ones(1, len(encoded), dtype=torch.bool, device=dev),
             len(self.classes_),
-            C=self.C,
-            tol=self.tol,
-            max_iter=self.max_iter,
+            LinearSettings(C=self.C, tol=self.tol, max_iter=self.max_iter),
         )
         self.mean_ = stack.mean[0, 0].cpu().numpy()
         self.scale_ = stack.scale[0, 0].cpu().numpy()
@@ -153,15 +151,17 @@ class MLPProbe(_ProbeBase):
             torch.from_numpy(encoded).to(dev),
             torch.ones(1, len(encoded), dtype=torch.bool, device=dev),
             len(self.classes_),
+            MLPSettings(
+                hidden=self.hidden,
+                alpha=self.alpha,
+                lr=self.lr,
+                batch_size=self.batch_size,
+                max_epochs=self.max_epochs,
+                tol=self.tol,
+                n_iter_no_change=self.n_iter_no_change,
+            ),
             seeds=[0 if self.random_state is None else int(self.random_state)],
             layer_ids=[0],
-            hidden=self.hidden,
-            alpha=self.alpha,
-            lr=self.lr,
-            batch_size=self.batch_size,
-            max_epochs=self.max_epochs,
-            tol=self.tol,
-            n_iter_no_change=self.n_iter_no_change,
         )
         self.mean_ = stack.mean[0, 0].cpu().numpy()
         self.scale_ = stack.scale[0, 0].cpu().numpy()

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import torch
 
-from probing.config import LinearSettings
 from probing.probes.lbfgs import batched_lbfgs
+from probing.probes.settings import LinearSettings
 from probing.probes.standardize import check_inputs, folded_logits, labels_per_seed, standardize
 
 Tensor = torch.Tensor
@@ -237,11 +237,8 @@ def fit_linear_stack(
     y: Tensor,
     train: Tensor,
     n_classes: int,
+    settings: LinearSettings | None = None,
     *,
-    C: float = LinearSettings.C,
-    tol: float = LinearSettings.tol,
-    max_iter: int = LinearSettings.max_iter,
-    bf16_warmup: bool | None = LinearSettings.bf16_warmup,
     layers_per_chunk: int | None = None,
 ) -> LinearStack:
     """Fit one multinomial logistic regression per (layer, seed) with a batched L-BFGS.
@@ -251,11 +248,12 @@ def fit_linear_stack(
         y: labels ``[N]`` or ``[S, N]`` in ``0..n_classes-1``.
         train: ``[S, N]`` bool, the training rows of each seed.
         n_classes: ``K``.
-        C: inverse L2 strength, as in scikit-learn.
-        tol: a problem stops when its max |gradient| (mean-loss scale) is below ``tol``.
-        max_iter: L-BFGS iterations at most (per phase).
-        bf16_warmup: first solve with bfloat16 products, then polish in float32 from there
-            (same optimum, fewer float32 passes); None = where bfloat16 is fast (``bf16_is_fast``).
+        settings: the hyper-parameters (default ``LinearSettings()``): ``C``, the inverse L2
+            strength as in scikit-learn; ``tol``, a problem stops when its max |gradient|
+            (mean-loss scale) is below it; ``max_iter``, L-BFGS iterations at most (per phase);
+            ``bf16_warmup``, first solve with bfloat16 products, then polish in float32 from
+            there (same optimum, fewer float32 passes), None = where bfloat16 is fast
+            (``bf16_is_fast``).
         layers_per_chunk: layers solved together (all seeds of a layer always are); None = all
             on a GPU, a cache-sized chunk on CPU (``CPU_CHUNK_BYTES``). Every problem runs its
             own L-BFGS, so the chunking (like the thread count) changes results only through
@@ -264,6 +262,8 @@ def fit_linear_stack(
     The returned stack also holds the logits of all ``N`` rows (``logits``), from the final
     float32 evaluation, so predicting the rows it was fitted on costs no further product.
     """
+    settings = settings or LinearSettings()
+    tol, max_iter, bf16_warmup = settings.tol, settings.max_iter, settings.bf16_warmup
     L, N, d = X.shape
     device = X.device
     train = train.to(device).bool()
@@ -271,7 +271,7 @@ def fit_linear_stack(
     y = labels_per_seed(y.to(device), S, N)
     check_inputs(X, train, K, y)
     n_train = train.sum(1).float()
-    lam = 1.0 / (C * n_train)  # [S]
+    lam = 1.0 / (settings.C * n_train)  # [S]
     onehot = torch.nn.functional.one_hot(y, K).float().transpose(1, 2)  # [S, K, N]
     weight = (train / n_train[:, None]).float()[:, None]  # [S, 1, N]
     warm = bf16_is_fast(device) if bf16_warmup is None else bf16_warmup

@@ -11,8 +11,9 @@ Example:
     >>> X = torch.randn(1, 100, 4)
     >>> y = (X[0, :, 0] > 0).long()
     >>> train = torch.ones(2, 100, dtype=torch.bool)
-    >>> stack = fit_mlp_stack(X, y, train, 2, seeds=[0, 1], layer_ids=[7], hidden=8,
-    ...                       max_epochs=5)
+    >>> from probing.probes.settings import MLPSettings
+    >>> stack = fit_mlp_stack(X, y, train, 2, MLPSettings(hidden=8, max_epochs=5), seeds=[0, 1],
+    ...                       layer_ids=[7])
     >>> stack.w1.shape, stack.n_iter.tolist()          # [L, S, d, H]; epochs run
     (torch.Size([1, 2, 4, 8]), [[5, 5]])
 """
@@ -25,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from probing.config import MLPSettings
 from probing.probes.batching import ActiveGroups
+from probing.probes.settings import MLPSettings
 from probing.probes.standardize import (
     check_inputs,
     labels_per_seed,
@@ -103,29 +104,25 @@ def fit_mlp_stack(
     y: Tensor,
     train: Tensor,
     n_classes: int,
+    settings: MLPSettings | None = None,
     *,
     seeds: Sequence[int],
     layer_ids: Sequence[int],
-    hidden: int = MLPSettings.hidden,
-    alpha: float = MLPSettings.alpha,
-    lr: float = MLPSettings.lr,
-    batch_size: int = MLPSettings.batch_size,
-    max_epochs: int = MLPSettings.max_epochs,
-    tol: float = MLPSettings.tol,
-    n_iter_no_change: int = MLPSettings.n_iter_no_change,
     layers_per_chunk: int | None = None,
     progress: bool = False,
     on_epoch: Callable[[int], None] | None = None,
 ) -> MLPStack:
-    """Fit one ReLU MLP (``hidden`` units) per (layer, seed), all trained together by Adam.
+    """Fit one ReLU MLP (``settings.hidden`` units) per (layer, seed), all trained together by
+    Adam.
 
     Each problem follows ``MLPClassifier``: batch-mean cross-entropy plus
     ``alpha / (2 * batch) * ||weights||^2``, Glorot-uniform initialisation, Adam (its bias
-    correction), and it stops once its epoch training loss has not improved by ``tol`` for more
-    than ``n_iter_no_change`` epochs, or after ``max_epochs``. Stopped problems are frozen; a
-    layer whose seeds have all stopped leaves the batch. Initialisation depends on (seed, layer
-    id) only and the batch order on the seed only, so a layer's probe does not depend on which
-    other layers are trained with it (or on ``layers_per_chunk``).
+    correction) with learning rate ``lr`` on batches of ``batch_size``, and it stops once its
+    epoch training loss has not improved by ``tol`` for more than ``n_iter_no_change`` epochs, or
+    after ``max_epochs`` (all of them ``settings``'s, default ``MLPSettings()``). Stopped
+    problems are frozen; a layer whose seeds have all stopped leaves the batch. Initialisation
+    depends on (seed, layer id) only and the batch order on the seed only, so a layer's probe does
+    not depend on which other layers are trained with it (or on ``layers_per_chunk``).
 
     Args:
         X, y, train, n_classes: as in ``fit_linear_stack``.
@@ -136,6 +133,7 @@ def fit_mlp_stack(
         progress: show an epoch progress bar.
         on_epoch: called with the number of finished epochs (e.g. to update an outer bar).
     """
+    settings = settings or MLPSettings()
     L, N, d = X.shape
     device = X.device
     train = train.to(device).bool()
@@ -147,12 +145,11 @@ def fit_mlp_stack(
     if layers_per_chunk is not None and layers_per_chunk < 1:
         raise ValueError(f"layers_per_chunk must be >= 1, got {layers_per_chunk}")
     if layers_per_chunk is None and device.type == "cpu":
+        hidden = settings.hidden
         per_layer = S * (d * hidden + hidden * n_classes) * 4 * 4  # weights, grads, 2 moments
         layers_per_chunk = max(1, CPU_MLP_CHUNK_BYTES // per_layer)
     step = min(L, layers_per_chunk or L)
-    trainer = _MLPTrainer(
-        y, train, K, seeds, hidden, alpha, lr, batch_size, max_epochs, tol, n_iter_no_change
-    )
+    trainer = _MLPTrainer(y, train, K, seeds, settings)
     parts, means, scales = [], [], []
     buffer = torch.empty(step, N, d, device=device)
     for lo in range(0, L, step):
@@ -175,22 +172,17 @@ class _MLPTrainer:
     train: Tensor  # [S, N] bool
     n_classes: int
     seeds: Sequence[int]
-    hidden: int
-    alpha: float
-    lr: float
-    batch_size: int
-    max_epochs: int
-    tol: float
-    n_iter_no_change: int
+    settings: MLPSettings
 
     def fit(self, Xp, mu, sd, layer_ids, progress, on_epoch) -> tuple[Tensor, ...]:
         """Train on preconditioned states ``Xp`` ``[L, N, d]``; returns w1, b1, w2, b2, epochs."""
         from tqdm.auto import tqdm
 
         L, _, d = Xp.shape
-        S, K, H = len(self.seeds), self.n_classes, self.hidden
+        settings = self.settings
+        S, K, H = len(self.seeds), self.n_classes, settings.hidden
         device = Xp.device
-        y, alpha, lr, tol = self.y, self.alpha, self.lr, self.tol
+        y, alpha, lr, tol = self.y, settings.alpha, settings.lr, settings.tol
         # One generator per (seed, layer id) draws that probe's first then second layer.
         init_rngs = [np.random.default_rng([s, 0, lay]) for lay in layer_ids for s in self.seeds]
 
@@ -218,7 +210,7 @@ class _MLPTrainer:
 
         desc = f"mlp layers {layer_ids[0]}-{layer_ids[-1]}"
         bar = tqdm(
-            range(self.max_epochs), desc=desc, unit="epoch", leave=False, disable=not progress
+            range(settings.max_epochs), desc=desc, unit="epoch", leave=False, disable=not progress
         )
         for epoch in bar:
             alive = active.any(1)
@@ -231,7 +223,7 @@ class _MLPTrainer:
             G = len(batch)
             epochs_run[batch.ids] += active.long()
             epoch_loss = torch.zeros(G, S, dtype=torch.float64, device=device)
-            for idx_np, valid_np in _epoch_batches(rows, shuffle_rngs, self.batch_size):
+            for idx_np, valid_np in _epoch_batches(rows, shuffle_rngs, settings.batch_size):
                 idx = torch.from_numpy(idx_np).to(device)
                 valid = torch.from_numpy(valid_np).to(device).float()
                 n_valid = valid.sum(1).clamp_min(1.0)  # [S]
@@ -262,7 +254,7 @@ class _MLPTrainer:
             worse = epoch_loss > best - tol
             stall = torch.where(active, torch.where(worse, stall + 1, 0), stall)
             best = torch.where(active, torch.minimum(best, epoch_loss), best)
-            active &= stall <= self.n_iter_no_change
+            active &= stall <= settings.n_iter_no_change
             if on_epoch is not None:
                 on_epoch(epoch + 1)
         bar.close()

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affprobe.act import Actor, read_queries
-from affprobe.act.cli import main
+from act import Actor, read_queries
+from act.cli import main
 from affprobe.taxonomy import AFFORDANCES
 from affprobe.umd import UMDDataset
 

@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from affprobe.act.evaluate import angle_deg, exact_maps, score_packet, summarise
+from act.evaluate import angle_deg, exact_maps, score_packet, summarise
 from affprobe.umd import UMDDataset
 
 
@@ -46,8 +46,9 @@ def test_scoring_arithmetic_on_known_maps():
 @pytest.mark.slow
 def test_act_eval_reports_three_figures_and_the_oracle(tmp_path, tiny_loaded, tiny_model_dir,
                                                        hand_router, biased_run, act_scenes):
-    from affprobe.act import Actor, evaluate
-    from affprobe.act.cli import main
+    from act import Actor
+    from act.cli import main
+    from act.evaluate import evaluate
     from probing.router import save_router
     from segmentation.checkpoint import load_run
 

@@ -43,7 +43,7 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from affprobe.act import Actor, Query
+    from act import Actor, Query
     from affprobe.runfolder import mark_folder
     from affprobe.synth import render_dataset
     from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES
@@ -129,7 +129,7 @@ def early_exit_row(name: str, loaded, layer: int, queries, repeats: int) -> dict
         for q in queries:
             for key, at in (("exit", layer), ("full", last)):
                 start = time.perf_counter()
-                query_states(loaded, [(q.image, q.instruction)], at)
+                query_states(loaded, [(q.image, q.instruction)], at, image_transform="native")
                 spent[key] += time.perf_counter() - start
         times = {k: min(times[k], spent[k] / len(queries)) for k in times}
     return {"name": name, "layers": last, "layer": layer, **times}

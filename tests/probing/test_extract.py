@@ -280,7 +280,7 @@ def test_bad_input_gives_one_clear_error_and_writes_nothing(tmp_path, tiny_env, 
     corrupt = tmp_path / "corrupt.png"
     corrupt.write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
     bad = {**images, "bowl": [corrupt, images["bowl"][1]]}
-    with pytest.raises(ValueError, match=f"image file {corrupt} is corrupt"):
+    with pytest.raises(ValueError, match=f"corrupt image {corrupt}"):
         extract(out, **{**kwargs, "images": bad})
     missing = {**images, "bowl": [tmp_path / "nope.png"]}
     with pytest.raises(FileNotFoundError, match="nope.png not found"):

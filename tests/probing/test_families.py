@@ -15,6 +15,7 @@ from probing.config import ExtractConfig
 from probing.extract import extract_store
 from probing.extract.plan import plan_inputs
 from probing.samples import build_protocol, pick_image_set
+from probing.transforms import PRESETS
 
 #: ``mismatched`` runs the inputs of ``full`` (the Qwen3-VL tests check which image it shows).
 CONDITIONS = ("full", "instruction_only", "image_only")
@@ -131,7 +132,7 @@ def test_batches_mix_lengths_and_left_padding_shifts_no_position(
 
     instructions, images = family_set
     loaded = load_model(str(family_model("qwen2_vl")), dtype="float32", device="cpu")
-    engine = GenericEngine(loaded, "last", {i.id: i for i in instructions})
+    engine = GenericEngine(loaded, "last", {i.id: i for i in instructions}, PRESETS["native"])
     protocol = build_protocol(instructions, pick_image_set(images, 1), CONDITIONS)
     units = plan_inputs(engine, protocol.inputs(CONDITIONS), 4)
     mixed = [b for u in units if u.image for b in u.batches

@@ -14,6 +14,7 @@ from threadpoolctl import threadpool_limits
 
 from probing.probes import LinearProbe, MLPProbe, fit_linear_stack, fit_mlp_stack, linear
 from probing.probes.mlp import _adam_steps
+from probing.probes.settings import LinearSettings, MLPSettings
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -79,8 +80,7 @@ def test_batched_linear_equals_separate_fits(bf16_warmup):
         torch.from_numpy(y),
         torch.from_numpy(train),
         4,
-        tol=tol,
-        bf16_warmup=bf16_warmup,
+        LinearSettings(tol=tol, bf16_warmup=bf16_warmup),
     )
     assert bool(stack.converged.all())
     for layer in range(3):
@@ -137,7 +137,7 @@ def test_preconditioner_keeps_the_optimum_and_saves_iterations(monkeypatch):
     Xt = torch.from_numpy(np.stack([X, X[:, ::-1].copy()])).float()
     train = torch.from_numpy(np.random.default_rng(2).random((2, len(y))) < 0.7)
     fit = lambda: fit_linear_stack(  # noqa: E731
-        Xt, torch.from_numpy(y), train, 4, tol=1e-6, bf16_warmup=False
+        Xt, torch.from_numpy(y), train, 4, LinearSettings(tol=1e-6, bf16_warmup=False)
     )
     with_basis = fit()
     monkeypatch.setattr(linear, "PRECONDITION_RANK", 0)
@@ -255,24 +255,24 @@ def test_mlp_stack_seeding_is_per_layer_and_seed():
     X, y = planted(n=300, d=8)
     X2 = np.stack([X, planted(n=300, d=8, seed=5)[0]])
     train = torch.ones(2, 300, dtype=torch.bool)
-    kw = dict(hidden=32, max_epochs=5)
+    settings = MLPSettings(hidden=32, max_epochs=5)
     both = fit_mlp_stack(
         torch.from_numpy(X2).float(),
         torch.from_numpy(y),
         train,
         4,
+        settings,
         seeds=[7, 8],
         layer_ids=[3, 9],
-        **kw,
     )
     alone = fit_mlp_stack(
         torch.from_numpy(X2[1:]).float(),
         torch.from_numpy(y),
         train[:1],
         4,
+        settings,
         seeds=[7],
         layer_ids=[9],
-        **kw,
     )
     torch.testing.assert_close(both.w1[1, 0], alone.w1[0, 0])
     assert not torch.allclose(both.w1[1, 0], both.w1[1, 1])
@@ -316,6 +316,8 @@ def test_layer_chunks_do_not_change_results():
     train = torch.from_numpy(np.random.default_rng(1).random((2, 200)) < 0.7)
     one, four = (fit_linear_stack(X, y, train, 4, layers_per_chunk=c) for c in (1, 4))
     torch.testing.assert_close(one.coef, four.coef, rtol=0, atol=0)
-    kw = dict(seeds=[1, 2], layer_ids=[0, 1, 2, 3], hidden=16, max_epochs=4)
-    one, four = (fit_mlp_stack(X, y, train, 4, layers_per_chunk=c, **kw) for c in (1, 4))
+    kw = dict(seeds=[1, 2], layer_ids=[0, 1, 2, 3])
+    settings = MLPSettings(hidden=16, max_epochs=4)
+    one, four = (fit_mlp_stack(X, y, train, 4, settings, layers_per_chunk=c, **kw)
+                 for c in (1, 4))
     torch.testing.assert_close(one.w1, four.w1, rtol=0, atol=0)

@@ -219,7 +219,7 @@ def test_the_early_exit_state_is_the_full_forwards_and_the_stores(
         reference = np.stack([reference_states(tiny_loaded, *q) for q in batch])
         stored = tiny_store.states(condition)[rows]
         for layer in range(tiny_loaded.num_layers):
-            ours = query_states(tiny_loaded, batch, layer, batch_size=2)
+            ours = query_states(tiny_loaded, batch, layer, image_transform="native", batch_size=2)
             assert relative_error(ours, reference[:, layer]) <= TOLERANCE, (condition, layer)
             assert relative_error(ours, stored[:, layer]) <= TOLERANCE, (condition, layer)
 
@@ -236,7 +236,8 @@ def test_the_layers_after_the_routers_never_run(tiny_loaded, tiny_images, layer)
     image = tiny_images["mug"][0]
     try:
         query_states(tiny_loaded, [(image, "Bring me a hot drink."), (None, "Fetch the mug."),
-                                   (image, None)], layer, batch_size=8)
+                                   (image, None)], layer, image_transform="native",
+                     batch_size=8)
     finally:
         for handle in handles:
             handle.remove()
@@ -276,6 +277,7 @@ def test_the_early_exit_on_the_generic_path(family, pool, family_model, family_s
             hidden = loaded.model(**inputs, output_hidden_states=True).hidden_states
         reference.append([h[0, -1] if pool == "last" else h[0].mean(0) for h in hidden])
     for layer in range(loaded.num_layers):
-        ours = query_states(loaded, queries, layer, pool=pool, batch_size=4)
+        ours = query_states(loaded, queries, layer, pool=pool, image_transform="native",
+                            batch_size=4)
         expected = np.stack([r[layer].numpy() for r in reference])
         assert relative_error(ours, expected) <= TOLERANCE, (family, layer)

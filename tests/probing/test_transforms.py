@@ -51,7 +51,7 @@ def test_the_processor_receives_psi0s_pixels_for_every_preset(tiny_loaded, tiny_
     native = processor(images=[image], return_tensors="pt")["pixel_values"]
     sizes = {}
     for name in PSI0_OPS:
-        prepared = Inputs(tiny_loaded, {}, name).image_inputs(path, [key])
+        prepared = Inputs(tiny_loaded, {}, parse_image_transform(name)).image_inputs(path, [key])
         reference = processor(images=[psi0_pixels(image, name)], return_tensors="pt")
         assert torch.equal(prepared.pixel_values, reference["pixel_values"]), name
         assert torch.equal(prepared.grid_thw, reference["image_grid_thw"]), name

@@ -16,7 +16,6 @@ from affprobe.io import to_jsonable
 from affprobe.runfolder import mark_folder
 from affprobe.synth import SynthConfig
 from affprobe.umd import UMDDataset
-from segmentation.checkpoint import config_from_dict
 from segmentation.cli import COMMAND_MODULES, main
 from segmentation.cli_train import train_config
 from segmentation.config import (
@@ -28,7 +27,8 @@ from segmentation.config import (
     ReportConfig,
     TrainConfig,
 )
-from segmentation.protocol import ProtocolConfig
+from segmentation.plan import ProtocolConfig
+from segmentation.run_config import config_from_dict
 
 #: Each command, the config its flags come from, and the arguments it requires.
 COMMANDS = {

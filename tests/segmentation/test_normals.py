@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from affprobe.umd import Intrinsics, read_depth
+from affprobe.images import read_depth
+from affprobe.umd import Intrinsics
 from segmentation.normals import (
     angular_error_deg,
     audit_frame,

@@ -11,12 +11,13 @@ import pytest
 import torch
 from PIL import Image
 
+from affprobe.images import read_rgb
 from segmentation.checkpoint import load_run
 from segmentation.collapse import collapse
 from segmentation.data import UMDSegmentationDataset
 from segmentation.evaluate import read_label_png
 from segmentation.isolation import GENERIC_PROMPT, Detector, Segmenter, choose_box, composite
-from segmentation.predict import predict_file, predict_maps, read_image
+from segmentation.predict import predict_file, predict_maps
 
 
 @pytest.mark.slow
@@ -146,7 +147,7 @@ def test_segment_predict_on_a_folder_of_images_of_any_size(narrow_run, odd_image
     assert [Path(p["image"]).name for p in printed] == names
     model, config = load_run(narrow_run)
     for shown, name in zip(printed, names, strict=True):
-        rgb = read_image(odd_images / name)
+        rgb = read_rgb(odd_images / name)
         height, width = rgb.shape[:2]
         x0, y0, side = _square_window(height, width)
         assert shown["fit"] == "square"
@@ -190,7 +191,7 @@ def test_segment_predict_isolates_the_object_before_the_network(
     segmenter = Segmenter(str(tiny_sam))
     for shown in json.loads(stdout)["images"]:
         path = Path(shown["image"])
-        rgb = read_image(path)
+        rgb = read_rgb(path)
         found = detector(rgb, GENERIC_PROMPT)
         best = found[choose_box([d.box for d in found], [d.score for d in found])]
         isolated = composite(rgb, segmenter(rgb, best.box))
@@ -210,7 +211,7 @@ def test_read_image_turns_a_photo_upright_by_its_exif_orientation(tmp_path):
     exif = Image.Exif()
     exif[0x0112] = 6  # "rotate 90 CW to display"
     Image.fromarray(rgb).save(tmp_path / "photo.png", exif=exif.tobytes())
-    np.testing.assert_array_equal(read_image(tmp_path / "photo.png"), np.rot90(rgb, -1))
+    np.testing.assert_array_equal(read_rgb(tmp_path / "photo.png"), np.rot90(rgb, -1))
 
 
 def test_predict_refuses_what_it_cannot_do_in_one_line(narrow_run, odd_images, segment,

@@ -24,8 +24,9 @@ from safetensors.torch import load_file
 from affprobe import faults
 from affprobe.device import torch_threads
 from segmentation.cli import main
+from segmentation.config import REGIMES
 from segmentation.epochs import BEST, LAST, METRICS
-from segmentation.protocol import REGIMES, ProtocolConfig, plan
+from segmentation.plan import ProtocolConfig, plan
 from segmentation.published import PUBLISHED_TAB5
 from segmentation.report import write_report
 

@@ -31,9 +31,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
+from affprobe.images import read_depth_file, read_rgb
 from affprobe.io import sha256_file, sha256_json, to_jsonable
 from affprobe.taxonomy import AFFORDANCES
+from probing.models import load_model
+from probing.router import load_router, query_states
+from segmentation.checkpoint import load_run, read_run_config
+from segmentation.config import DEFAULT_TAU
+from segmentation.grasp import grasp_packet, intrinsics_tuple
+from segmentation.predict import (
+    default_intrinsics,
+    predict_maps,
+    render_overlay,
+    resolve_fit,
+    run_frame_size,
+)
 
 #: The stages ``timings`` reports, in order (seconds each; ``total`` is their sum).
 STAGES = ("vla", "router", "decoder", "packet")
@@ -114,10 +128,8 @@ class ActResult:
 
 
 def _rgb(image: ImageLike) -> tuple[np.ndarray, str | None]:
-    from segmentation.predict import read_image
-
     if isinstance(image, (str, os.PathLike)):
-        return read_image(image), str(image)
+        return read_rgb(image), str(image)
     rgb = np.asarray(image.convert("RGB") if hasattr(image, "convert") else image)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"image: expected an RGB uint8 array [H, W, 3], got {rgb.dtype} "
@@ -127,8 +139,6 @@ def _rgb(image: ImageLike) -> tuple[np.ndarray, str | None]:
 
 def _depth(depth: Any, shape: tuple[int, int], image: str | None) -> tuple[np.ndarray | None,
                                                                             str | None]:
-    from segmentation.predict import read_depth_file
-
     if depth is None:
         return None, None
     name = str(depth) if isinstance(depth, (str, os.PathLike)) else None
@@ -141,7 +151,6 @@ def _depth(depth: Any, shape: tuple[int, int], image: str | None) -> tuple[np.nd
 
 def segmenter_record(folder: str | os.PathLike[str], which: str = "best") -> dict[str, Any]:
     """What identifies a ``segment train`` run: its folder, weights digest and config hash."""
-    from segmentation.checkpoint import read_run_config
 
     config, _ = read_run_config(folder)
     weights = Path(folder) / f"{which}.safetensors"
@@ -172,9 +181,6 @@ class Actor:
     def __init__(self, loaded: Any, router: Any, decoder: Any, train_config: Any, *,
                  tau: float | None = None, fit: str = "auto", batch_size: int = 8,
                  models: dict[str, Any] | None = None) -> None:
-        from segmentation.config import DEFAULT_TAU
-        from segmentation.predict import run_frame_size
-
         router.check_model(loaded)
         unknown = [c for c in router.classes if c not in AFFORDANCES]
         if unknown:
@@ -195,9 +201,6 @@ class Actor:
              allow_download: bool = False, **settings: Any) -> Actor:
         """Load the three parts: the router and the run's config are read (and the router
         checked against the VLA) before the decoder loads."""
-        from probing.models import load_model
-        from probing.router import load_router
-        from segmentation.checkpoint import load_run, read_run_config
 
         fitted = load_router(router)
         read_run_config(segmenter)  # a folder that is not a training run: one error, early
@@ -230,7 +233,6 @@ class Actor:
     def route(self, queries: Sequence[tuple[ImageLike, str]]) -> tuple[np.ndarray, float, float]:
         """Class probabilities ``[N, K]`` (router order) and the seconds the VLA and the router
         took for the whole batch."""
-        from probing.router import query_states
 
         start = time.perf_counter()
         states = query_states(self.loaded, [(_query_image(i), t) for i, t in queries],
@@ -244,7 +246,6 @@ class Actor:
     def predict(self, rgb: np.ndarray) -> Any:
         """The decoder's full-frame maps and normals of one image
         (:class:`segmentation.predict.Prediction`)."""
-        from segmentation.predict import predict_maps, resolve_fit
 
         fit = resolve_fit(self.fit, rgb.shape[:2], self.frame_hw)
         return predict_maps(self.decoder, rgb, self.train_config.crop, self.train_config.size,
@@ -253,7 +254,6 @@ class Actor:
     def packets(self, prediction: Any, ranked: Sequence[str], depth: np.ndarray | None,
                 intrinsics: tuple[float, float, float, float]) -> list[Any]:
         """The grasp packet of each class in ``ranked`` (Eq. 2)."""
-        from segmentation.grasp import grasp_packet
 
         return [grasp_packet(prediction.probabilities, c, depth=depth, intrinsics=intrinsics,
                              normals=prediction.normals, tau=self.tau) for c in ranked]
@@ -283,9 +283,6 @@ class Actor:
 
     def _answer(self, query: Query, row: np.ndarray, decoded: dict[str, tuple[Any, float]],
                 intrinsics: Any, top_k: int, vla_s: float, router_s: float) -> ActResult:
-        from segmentation.grasp import intrinsics_tuple
-        from segmentation.predict import default_intrinsics
-
         rgb, image = _rgb(query.image)
         key = image if image is not None else f"id:{id(query.image)}"
         start = time.perf_counter()
@@ -320,7 +317,6 @@ class Actor:
     def overlay(self, result: ActResult, image: ImageLike) -> np.ndarray:
         """RGB overlay of ``result`` on ``image``: the routed class's mask (or the top-k's),
         each packet's contact point and normal arrow."""
-        from segmentation.predict import render_overlay
 
         return render_overlay(_rgb(image)[0], result.prediction, result.packets,
                               result.intrinsics, self.tau)
@@ -330,7 +326,6 @@ def _query_image(image: ImageLike) -> Any:
     """What ``query_states`` reads: a path as given, an array as a PIL image."""
     if isinstance(image, (str, os.PathLike)) or image is None or hasattr(image, "convert"):
         return image
-    from PIL import Image
 
     return Image.fromarray(np.asarray(image, dtype=np.uint8))
 

@@ -40,8 +40,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from affprobe.act.config import ACT_EVAL, ActEvalConfig
+from act.answer import check_parts, load_actor
+from act.config import ActEvalConfig
+from affprobe.figures import figure_and_axes, save_figure
+from affprobe.io import write_json, write_text
+from affprobe.kinds import AFFPROBE_ACT_EVAL
+from affprobe.runfolder import mark_folder, output_folder
+from affprobe.tables import Table
 from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES, NUM_AFFORDANCES
+from affprobe.umd import UMDDataset
+from prompts import load_instructions
+from prompts.splits import held_out_phrasings
+from segmentation.grasp import grasp_packet
 
 NOTE_ORACLE = ("oracle router: the instruction's true affordance replaces the router's choice, "
                "so its row measures the decoder alone")
@@ -59,9 +69,6 @@ def eval_items(data: str | os.PathLike[str], seed: int, split: str = "test",
                frames: int = 1) -> tuple[Any, list[EvalItem]]:
     """The dataset and its pairs: each held-out instruction (phrase split of ``seed``) with the
     first ``frames`` frames of its object in ``split`` (``all``: every instance)."""
-    from affprobe.umd import UMDDataset
-    from prompts import load_instructions
-    from prompts.splits import held_out_phrasings
 
     if frames < 1:
         raise ValueError(f"frames: expected at least 1, got {frames}")
@@ -101,7 +108,6 @@ def score_packet(probabilities: np.ndarray, normals: np.ndarray | None, task: st
     """``(on_part, normal_error_deg)`` of ``task``'s packet against the ground truth:
     whether ``u_c`` lies on a part labelled ``required``, and the angle to the exact normal at
     ``u_c`` (None without a packet, a normal, or an exact normal there)."""
-    from segmentation.grasp import grasp_packet
 
     packet = grasp_packet(probabilities, task, normals=normals, tau=tau)
     if not packet.found:
@@ -179,8 +185,6 @@ def _deg(value: float | None) -> str:
 
 
 def summary_table(summary: dict[str, dict[str, Any]]) -> Any:
-    from affprobe.tables import Table
-
     rows = [[label, f"{s['routing_accuracy']:.1f}", f"{s['on_part_rate']:.1f}",
              _deg(s["normal_error_mean"]), _deg(s["normal_error_median"]),
              str(s["queries"]), str(s["normals_scored"])]
@@ -193,8 +197,6 @@ def summary_table(summary: dict[str, dict[str, Any]]) -> Any:
 
 
 def class_table(items: pd.DataFrame) -> Any:
-    from affprobe.tables import Table
-
     rows = []
     for name in AFFORDANCES:
         part = items[items["affordance"] == name]
@@ -214,7 +216,6 @@ def class_table(items: pd.DataFrame) -> Any:
 def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
     """Per required affordance: the on-part rate (left) and the mean normal error (right),
     router vs oracle router."""
-    from affprobe.figures import figure_and_axes
 
     fig, axes = figure_and_axes(ax, ncols=2, width=5.0, height=3.4)
     names = [a for a in AFFORDANCES if (items["affordance"] == a).any()]
@@ -237,15 +238,10 @@ def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
 def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
                  decode: Callable[..., Any] | None = None, note: str = "") -> dict[str, Any]:
     """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary."""
-    from affprobe.act.answer import check_parts, load_actor
-    from affprobe.figures import save_figure
-    from affprobe.io import write_json, write_text
-    from affprobe.runfolder import mark_folder, output_folder
-    from affprobe.umd import UMDDataset
 
     UMDDataset(config.data)  # a missing data folder: one error, before any output
     check_parts(config)
-    with output_folder(out, ACT_EVAL) as folder:
+    with output_folder(out, AFFPROBE_ACT_EVAL) as folder:
         actor = load_actor(config)
         seed = actor.router.seed if config.seed is None else config.seed
         items = evaluate(actor, config.data, seed=seed, split=config.split,
@@ -266,6 +262,7 @@ def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
                   overall.markdown(), *[f"_{n}_" for n in overall.notes], "",
                   classes.markdown(), "", "![on-part rate and normal error](act_eval.png)", ""]
         write_text(folder / "REPORT.md", "\n".join(lines))
-        mark_folder(folder, ACT_EVAL, config, seed=seed, summary=summary, models=actor.models)
+        mark_folder(folder, AFFPROBE_ACT_EVAL, config, seed=seed, summary=summary,
+                    models=actor.models)
     return summary
 

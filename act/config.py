@@ -6,14 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from affprobe.config import float_list, nested, option
+from affprobe.device import DTYPES
 from segmentation.config import DEFAULT_TAU
-
-#: The output folder kinds (issue 12: ``run.json`` ``kind``).
-ACT = "affprobe act"
-ACT_EVAL = "affprobe act-eval"
-DEMO_ACT = "affprobe demo-act"
-DEVICES = ("cpu", "cuda", "auto")
-DTYPES = ("float32", "bfloat16", "float16", "auto")
 
 
 @dataclass

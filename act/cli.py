@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import argparse
 
-from affprobe.act.config import ActConfig, ActEvalConfig
+from act.config import ActConfig, ActEvalConfig
+from affprobe.cli_util import run_cli
 from affprobe.config import add_config_arguments, config_from_arguments
 
 
@@ -59,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _act(args: argparse.Namespace) -> int:
-    from affprobe.act.answer import act, act_queries
+    from act.answer import act, act_queries  # lazy: `affprobe --help` loads no model code
 
     config = config_from_arguments(args.spec, args)
     if args.queries is not None:
@@ -80,7 +81,7 @@ def _act(args: argparse.Namespace) -> int:
 
 
 def _act_eval(args: argparse.Namespace) -> int:
-    from affprobe.act.evaluate import run_act_eval, summary_table
+    from act.evaluate import run_act_eval, summary_table  # lazy: as above
 
     summary = run_act_eval(config_from_arguments(args.spec, args), args.out)
     print(summary_table(summary).markdown(), end="")
@@ -89,7 +90,7 @@ def _act_eval(args: argparse.Namespace) -> int:
 
 
 def _demo_act(args: argparse.Namespace) -> int:
-    from affprobe.act.demo import DemoActConfig, answer_demo_query
+    from act.demo import DemoActConfig, answer_demo_query  # lazy: as above
 
     path = answer_demo_query(DemoActConfig(report=args.report, out=args.out,
                                            segmenter=args.segmenter, evaluate=not args.no_eval))
@@ -98,11 +99,9 @@ def _demo_act(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from affprobe.cli_util import run_cli
-
     return run_cli("affprobe", "Where to act, from one instruction: a VLA's state routes to an "
                    "affordance, the decoder's maps give the grasp packet.",
-                   ["affprobe.act.cli"], argv)
+                   ["act.cli"], argv)
 
 
 if __name__ == "__main__":

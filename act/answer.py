@@ -1,7 +1,7 @@
 """``affprobe act``'s outputs: one query to ``act.json`` and an overlay, a queries file to JSONL.
 
 One query writes into ``--out`` (an output folder of kind ``affprobe act``): ``act.json`` (the
-:meth:`~affprobe.act.actor.ActResult.as_dict` record plus ``models``), ``overlay.png`` and
+:meth:`~act.actor.ActResult.as_dict` record plus ``models``), ``overlay.png`` and
 ``run.json``. A queries file (CSV with columns ``image, instruction`` and optionally ``depth``;
 relative paths are read from the CSV's folder) writes ``answers.jsonl``, one record per row in
 the file's order (``row`` is the 1-based data row), and ``overlays/<row>.png``. Answers are
@@ -18,10 +18,14 @@ import os
 from pathlib import Path
 from typing import Any
 
-from affprobe.act.actor import Actor, ActResult, Query
-from affprobe.act.config import ACT, ActConfig
+from act.actor import Actor, ActResult, Query
+from act.config import ActConfig
 from affprobe.io import commit, fsync_path, sha256_file, sha256_json, write_json
+from affprobe.kinds import AFFPROBE_ACT
 from affprobe.runfolder import mark_folder, output_folder, read_run_record
+from probing.router import load_router
+from segmentation.checkpoint import read_run_config
+from segmentation.evaluate import write_rgb_png
 
 ANSWERS = "answers.jsonl"
 PARTIAL = ".answers.jsonl.partial"
@@ -37,8 +41,6 @@ def load_actor(config: ActConfig | Any) -> Actor:
 
 def check_parts(config: ActConfig | Any) -> None:
     """Name a missing router or run folder before an output folder is made."""
-    from probing.router import load_router
-    from segmentation.checkpoint import read_run_config
 
     load_router(config.models.router)
     read_run_config(config.models.segmenter)
@@ -58,7 +60,6 @@ def act(config: ActConfig, image: str | os.PathLike[str], instruction: str,
         depth: str | os.PathLike[str] | None = None,
         out: str | os.PathLike[str] | None = None) -> ActResult:
     """``affprobe act IMAGE INSTRUCTION``: answer one query, writing into ``out`` if given."""
-    from segmentation.evaluate import write_rgb_png
 
     _check_file(Path(image), "image")
     _check_file(None if depth is None else Path(depth), "depth file")
@@ -68,7 +69,7 @@ def act(config: ActConfig, image: str | os.PathLike[str], instruction: str,
     if out is None:
         return load_actor(config).act(image, instruction, depth, intrinsics=config.intrinsics,
                                       top_k=config.top_k)
-    with output_folder(out, ACT) as folder:
+    with output_folder(out, AFFPROBE_ACT) as folder:
         (folder / ANSWERS).unlink(missing_ok=True)
         actor = load_actor(config)
         result = actor.act(image, instruction, depth, intrinsics=config.intrinsics,
@@ -78,7 +79,7 @@ def act(config: ActConfig, image: str | os.PathLike[str], instruction: str,
             files["overlay"] = str(write_rgb_png(folder / "overlay.png",
                                                  actor.overlay(result, image)))
         write_json(folder / "act.json", {**record(result, actor), "files": files})
-        mark_folder(folder, ACT, config, image=str(image), instruction=instruction,
+        mark_folder(folder, AFFPROBE_ACT, config, image=str(image), instruction=instruction,
                     depth=None if depth is None else str(depth), models=actor.models)
     return result
 
@@ -138,12 +139,11 @@ def _done_lines(partial: Path) -> int:
 def act_queries(config: ActConfig, queries_file: str | os.PathLike[str],
                 out: str | os.PathLike[str]) -> Path:
     """``affprobe act --queries FILE.csv --out DIR``: answer every row to ``answers.jsonl``."""
-    from segmentation.evaluate import write_rgb_png
 
     queries = read_queries(queries_file)
     check_parts(config)
     key = sha256_json({"queries": sha256_file(queries_file), "config": config})
-    with output_folder(out, ACT) as folder:
+    with output_folder(out, AFFPROBE_ACT) as folder:
         previous = read_run_record(folder) or {}
         partial = folder / PARTIAL
         if previous.get("resume_key") != key:
@@ -151,7 +151,7 @@ def act_queries(config: ActConfig, queries_file: str | os.PathLike[str],
         (folder / ANSWERS).unlink(missing_ok=True)
         (folder / "act.json").unlink(missing_ok=True)
         actor = load_actor(config)
-        mark_folder(folder, ACT, config, queries=str(queries_file), rows=len(queries),
+        mark_folder(folder, AFFPROBE_ACT, config, queries=str(queries_file), rows=len(queries),
                     resume_key=key, models=actor.models)
         done = _done_lines(partial)
         todo = queries[done:]

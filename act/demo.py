@@ -25,7 +25,22 @@ import os
 from pathlib import Path
 from typing import Any
 
-from affprobe.act.config import DEMO_ACT, ActConfig, ActEvalConfig, ModelsConfig
+import pandas as pd
+
+from act.answer import load_actor, record
+from act.config import ActConfig, ActEvalConfig, ModelsConfig
+from act.evaluate import eval_items, run_act_eval, summary_table
+from affprobe.io import write_json, write_text
+from affprobe.kinds import AFFPROBE_DEMO_ACT
+from affprobe.runfolder import mark_folder, output_folder
+from affprobe.umd import UMDDataset
+from probing.config import RouterConfig
+from probing.router import fit_router
+from probing.store import open_store
+from prompts import load_instructions
+from prompts.splits import held_out_phrasings
+from segmentation.evaluate import write_rgb_png
+from segmentation.protocol import demo_run, demo_scenes
 
 DEMO_NOTE = ("The demo's models are **random**: a tiny random Qwen3-VL (the probing demo's "
              "`tiny`) routes, and a decoder over a tiny random DINOv2 trained for a few CPU "
@@ -52,9 +67,6 @@ class DemoActConfig:
 def demo_query(scenes: str | os.PathLike[str], seed: int = DEMO_SEED) -> tuple[Any, Any]:
     """The fallback query: the first held-out phrasing of :data:`DEMO_PAIR` under ``seed`` and
     the first test frame of its object."""
-    from affprobe.umd import UMDDataset
-    from prompts import load_instructions
-    from prompts.splits import held_out_phrasings
 
     held = held_out_phrasings(seed)[DEMO_PAIR]
     instruction = next(i for i in load_instructions()
@@ -68,9 +80,8 @@ def demo_query(scenes: str | os.PathLike[str], seed: int = DEMO_SEED) -> tuple[A
 
 def chosen_query(scenes: str | os.PathLike[str], items: Any, seed: int) -> tuple[Any, Any, str]:
     """``(frame, instruction, why)``: the first evaluated pair (``act-eval``'s ``items``, same
-    order as :func:`affprobe.act.evaluate.eval_items`) routed correctly with its packet on the
+    order as :func:`act.evaluate.eval_items`) routed correctly with its packet on the
     required part, else the first with any packet, else :func:`demo_query`."""
-    from affprobe.act.evaluate import eval_items
 
     rules = (("routed correctly, packet on the required part",
               items["routed_correct"] & items["on_part"]),
@@ -85,8 +96,6 @@ def chosen_query(scenes: str | os.PathLike[str], items: Any, seed: int) -> tuple
 
 
 def _segmenter(config: DemoActConfig) -> Path:
-    from segmentation.protocol import demo_run
-
     run = Path(config.segmenter) if config.segmenter else demo_run("seed42")
     if not (run / "best.safetensors").is_file():
         raise FileNotFoundError(f"the segmentation demo's decoder {run} is not trained yet; run "
@@ -96,17 +105,7 @@ def _segmenter(config: DemoActConfig) -> Path:
 
 def answer_demo_query(config: DemoActConfig | None = None) -> Path:
     """Fit the demo's router, answer its query, evaluate; returns ``ACT.md``."""
-    import pandas as pd
 
-    from affprobe.act.answer import load_actor, record
-    from affprobe.act.evaluate import run_act_eval, summary_table
-    from affprobe.io import write_json, write_text
-    from affprobe.runfolder import mark_folder, output_folder
-    from probing.config import RouterConfig
-    from probing.router import fit_router
-    from probing.store import open_store
-    from segmentation.evaluate import write_rgb_png
-    from segmentation.protocol import demo_scenes
 
     config = config or DemoActConfig()
     report = Path(config.report)
@@ -116,7 +115,7 @@ def answer_demo_query(config: DemoActConfig | None = None) -> Path:
                                 "`probe demo` first")
     segmenter = _segmenter(config)
     scenes = Path(config.scenes) if config.scenes else demo_scenes(progress=False)
-    with output_folder(config.out, DEMO_ACT) as out:
+    with output_folder(config.out, AFFPROBE_DEMO_ACT) as out:
         router = fit_router(open_store(store), out / "router",
                             RouterConfig(layer="best", sweep=str(sweep), seed=DEMO_SEED))
         models = ModelsConfig(vla=router.model, router=str(out / "router"),
@@ -147,6 +146,6 @@ def answer_demo_query(config: DemoActConfig | None = None) -> Path:
                  "![the routed class's mask, contact point and normal](overlay.png)", "",
                  *evaluation]
         path = write_text(out / "ACT.md", "\n".join(lines))
-        mark_folder(out, DEMO_ACT, config, instruction=instruction.id,
+        mark_folder(out, AFFPROBE_DEMO_ACT, config, instruction=instruction.id,
                     image=str(frame.rgb_path), models=actor.models)
     return path

@@ -1,0 +1,169 @@
+"""The paper's segmentation protocol as data: its settings and the runs they plan.
+
+:class:`ProtocolConfig` is everything ``segment run`` does; :func:`plan` lists its trainings
+(the decoder at each of ``seeds`` with normals; without normals and the DeepLabV3 control at
+``ablation_seed``, Sec. 5-6) and its evaluations (each training on the test split, and the
+``ablation_seed`` run under each isolation regime of Tab. 5). Running them is
+:func:`segmentation.protocol.run_protocol`'s job; this module loads no model, so the command line
+builds its flags from it.
+
+Example:
+    >>> config = ProtocolConfig(data="/data/umd", out="runs/paper", isolation=("oracle",))
+    >>> trainings, evaluations = plan(config)
+    >>> [t.name for t in trainings]
+    ['seed41', 'seed42', 'seed43', 'no-normals-seed42', 'deeplabv3-seed42']
+    >>> [e.folder.as_posix() for e in evaluations][-1]
+    'runs/paper/eval/seed42-isolation-oracle'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+from affprobe.checkpoints import resolve_checkpoint
+from affprobe.config import int_list, nested, option, split_list
+from affprobe.distributed import env_world_size
+from segmentation.config import (
+    DETECTORS,
+    REGIMES,
+    SEGMENTERS,
+    EvalConfig,
+    ReportConfig,
+    TrainConfig,
+)
+
+MAIN_LABEL = "Ours (multi-task, w/ normals)"
+NO_NORMALS_LABEL = "Ours (multi-task, w/o normals)"
+CONTROL_LABEL = "DeepLabV3 control"
+
+
+@dataclass
+class ProtocolConfig:
+    """Everything ``segment run`` does; written into its ``run.json``.
+
+    ``train`` holds the settings shared by every training (``run_protocol`` sets each run's
+    ``data``, ``out``, ``seed``, ``arch`` and ``no_normals``), ``eval`` those of every
+    evaluation (the split is the test split), ``report`` those of the report.
+    """
+
+    data: str = option("", metavar="DIR", required=True,
+                       help="UMD-layout folder (real UMD or affprobe synthetic scenes)")
+    out: str = option("", metavar="DIR", required=True,
+                      help="the run folder: train/, eval/ and report/")
+    seeds: tuple[int, ...] = option((41, 42, 43), parse=int_list, metavar="S[,S]",
+                                    help="seeds of the main model (reported as mean ± std)")
+    ablation_seed: int = option(42, help="seed of the ablations (--no-normals, the DeepLabV3 "
+                                         "control) and of the isolation evaluations")
+    skip_ablations: bool = option(False, help="train and evaluate the main model's seeds only")
+    control_epochs: int | None = option(None, metavar="N",
+                                        help="epochs of the DeepLabV3 control (default: --epochs)")
+    isolation: tuple[str, ...] | None = option(
+        None, parse=split_list, metavar="REGIME[,REGIME]",
+        help=f"Tab. 5: also evaluate the seed-42 run with the object isolated, per regime "
+             f"({', '.join(REGIMES)}; the paper's table is all three)")
+    report_dir: str | None = option(None, metavar="DIR",
+                                    help="where the report goes (default: OUT/report)")
+    progress: bool = option(True, help="show progress bars")
+    train: TrainConfig = nested(TrainConfig, prefix="",
+                                exclude=("data", "out", "seed", "arch", "no_normals", "resume"))
+    eval: EvalConfig = nested(lambda: EvalConfig(batch_size=8, device="auto"), prefix="",
+                              exclude=("split", "isolation", "progress"))
+    report: ReportConfig = nested(ReportConfig, prefix="report-")
+
+    @property
+    def report_folder(self) -> Path:
+        return Path(self.report_dir) if self.report_dir else Path(self.out) / "report"
+
+    def validate(self) -> ProtocolConfig:
+        """Check every setting and every planned training's config; return ``self``."""
+        if not (self.data and self.out):
+            raise ValueError("data (--data, a UMD-layout folder) and out (--out, the run folder) "
+                             "are required")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and at least one, got {list(self.seeds)}")
+        unknown = sorted(set(self.isolation or ()) - set(REGIMES))
+        if unknown:
+            raise ValueError(f"unknown isolation regime {', '.join(unknown)}; expected some of "
+                             f"{', '.join(REGIMES)}")
+        if self.isolation and self.ablation_seed not in self.seeds:
+            raise ValueError(f"isolation evaluates the seed-{self.ablation_seed} run: include "
+                             f"{self.ablation_seed} in --seeds or choose --ablation-seed")
+        if self.control_epochs is not None and self.control_epochs < 1:
+            raise ValueError(f"control_epochs must be >= 1, got {self.control_epochs}")
+        if env_world_size() != 1:
+            raise ValueError("segment run trains its runs one after another in one process; "
+                             "run `segment train` under torchrun for DDP")
+        trainings, evaluations = plan(self)
+        for training in trainings:
+            training.config.validate()
+        for evaluation in evaluations:
+            evaluation.config.validate()
+        self.report.validate()
+        _check_isolation_models(self)
+        return self
+
+
+@dataclass(frozen=True)
+class Training:
+    """One planned training run: its folder name, report label and config."""
+
+    name: str
+    label: str
+    config: TrainConfig
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.config.out)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One planned evaluation: of ``training``, on the test split, under ``config``."""
+
+    name: str
+    training: Training
+    config: EvalConfig
+    folder: Path
+
+
+def plan(config: ProtocolConfig) -> tuple[list[Training], list[Evaluation]]:
+    """The trainings and evaluations of ``config``, in the order they run."""
+    out = Path(config.out)
+
+    def training(name: str, label: str, seed: int, **settings) -> Training:
+        settings.setdefault("deeplab_weights", None)
+        run = dataclasses.replace(config.train, data=config.data, out=str(out / "train" / name),
+                                  seed=seed, resume=False, **settings)
+        return Training(name, label, run)
+
+    trainings = [training(f"seed{s}", MAIN_LABEL, s) for s in config.seeds]
+    s = config.ablation_seed
+    if not config.skip_ablations:
+        trainings.append(training(f"no-normals-seed{s}", NO_NORMALS_LABEL, s, no_normals=True))
+        trainings.append(training(
+            f"deeplabv3-seed{s}", CONTROL_LABEL, s, arch="deeplabv3", no_normals=True,
+            deeplab_weights=config.train.deeplab_weights,
+            epochs=config.control_epochs or config.train.epochs))
+    base = dataclasses.replace(config.eval, split="test", isolation="none",
+                               progress=config.progress)
+    evaluations = [Evaluation(t.name, t, base, out / "eval" / t.name) for t in trainings]
+    headline = next((t for t in trainings if t.name == f"seed{s}"), None)
+    for regime in config.isolation or ():
+        name = f"seed{s}-isolation-{regime}"
+        evaluations.append(Evaluation(name, headline, dataclasses.replace(base, isolation=regime),
+                                      out / "eval" / name))
+    return trainings, evaluations
+
+
+def _check_isolation_models(config: ProtocolConfig) -> None:
+    """The isolation checkpoints are found (offline) before any training starts."""
+    isolator = config.eval.isolator
+    if not config.isolation or isolator.allow_download:
+        return
+    resolve_checkpoint(SEGMENTERS.get(isolator.segmenter, isolator.segmenter),
+                       what="SAM segmenter", flag="--allow-download")
+    if set(config.isolation) - {"oracle"}:
+        resolve_checkpoint(DETECTORS.get(isolator.detector, isolator.detector),
+                           what="Grounding DINO detector", flag="--allow-download")
