@@ -2,8 +2,9 @@
 
 The top floor: the only package that imports both halves; nothing imports it (``probing`` and
 ``segmentation`` import neither it nor each other). :class:`Actor` answers
-``act(image, instruction, depth=None)``; :func:`run_act_eval` scores it end to end on synthetic
-scenes; :func:`answer_demo_query` is the demo's answered query. See ``docs/act.md``.
+``act(image, instruction, depth=None)``; :func:`run_act_eval` scores it end to end on the
+router's held-out instructions (synthetic scenes, or UMD with depth); :func:`answer_demo_query`
+is the demo's answered query. See ``docs/act.md``.
 """
 
 from __future__ import annotations

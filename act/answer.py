@@ -39,11 +39,12 @@ def load_actor(config: ActConfig | Any) -> Actor:
                       tau=m.tau, fit=m.fit, batch_size=m.batch_size)
 
 
-def check_parts(config: ActConfig | Any) -> None:
-    """Name a missing router or run folder before an output folder is made."""
+def check_parts(config: ActConfig | Any) -> tuple[Any, Any]:
+    """Name a missing router or run folder before an output folder is made; returns the router
+    and the run's training config."""
 
-    load_router(config.models.router)
-    read_run_config(config.models.segmenter)
+    router = load_router(config.models.router)
+    return router, read_run_config(config.models.segmenter)[0]
 
 
 def _check_file(path: Path | None, what: str) -> None:

@@ -36,10 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.set_defaults(func=_act, spec=add_config_arguments(a, ActConfig))
 
     e = subparsers.add_parser(
-        "act-eval", help="score router + decoder on held-out instructions and synthetic scenes",
-        description="Pair the router seed's held-out phrasings with synthetic frames of their "
-        "object and report routing accuracy, the on-part rate of the packet's point and the "
-        "normal's angular error, each also with an oracle router.")
+        "act-eval", help="score router + decoder on held-out instructions, scenes of known parts",
+        description="Pair the router's held-out phrasings (the phrase split router.json "
+        "records) with frames of their object (a synthetic set, or UMD with depth) and report "
+        "routing accuracy, the on-part rate of the packet's point and the normal's angular "
+        "error (against exact normals, else normals derived from depth), each also with an "
+        "oracle router.")
     e.add_argument("--out", required=True, metavar="DIR", help="report folder")
     e.set_defaults(func=_act_eval, spec=add_config_arguments(e, ActEvalConfig))
 

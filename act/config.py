@@ -46,15 +46,17 @@ class ActConfig:
 
 @dataclass
 class ActEvalConfig:
-    """``affprobe act-eval``: held-out instructions on synthetic scenes of known geometry."""
+    """``affprobe act-eval``: the router's held-out instructions on scenes of known parts."""
 
     models: ModelsConfig = nested(ModelsConfig, prefix="")
-    data: str = option("", required=True, metavar="SYNTH",
-                       help="a synthetic set (affprobe.synth / `segment synth`): exact parts "
-                            "and normals")
+    data: str = option("", required=True, metavar="UMD",
+                       help="a UMD-layout folder: a synthetic set (affprobe.synth / `segment "
+                            "synth`: exact parts and normals) or UMD with depth (normals "
+                            "derived from depth)")
     split: str = option("test", choices=("test", "train", "all"),
                         help="which instances' frames are shown")
     frames: int = option(1, metavar="N", help="frames per object (each paired with every "
                                               "held-out instruction of that object)")
     seed: int | None = option(None, help="phrase-split seed of the held-out instructions "
-                                         "(default: the router's)")
+                                         "(default: the router's; a seed whose held-out "
+                                         "phrasings include any the router saw is refused)")

@@ -1,12 +1,12 @@
 """The demo's answered query: ``probe demo`` + ``segment demo`` joined by a router.
 
 :func:`answer_demo_query` runs after both demos. It fits a router on the probing demo's ``tiny``
-store at the layer its sweep found best (``probe router --layer best``), loads the segmentation
-demo's seed-42 decoder (kept in the cache: :func:`segmentation.protocol.demo_run`), and answers
-one held-out instruction (the router seed's phrase split) about a held-out synthetic scene with
-its depth: the first pair of the evaluation, in its order, that the router routes correctly and
-whose packet lands on the required part (else the first with any packet; else a mug). It
-writes into ``reports/demo/act/`` (a folder of kind ``affprobe demo-act``):
+store at the layer chosen on validation phrasings (``probe router --layer best``), loads the
+segmentation demo's seed-42 decoder (kept in the cache: :func:`segmentation.protocol.demo_run`),
+and answers one held-out instruction (the router seed's phrase split) about a held-out synthetic
+scene with its depth: the first pair of the evaluation, in its order, that the router routes
+correctly and whose packet lands on the required part (else the first with any packet; else a mug).
+It writes into ``reports/demo/act/`` (a folder of kind ``affprobe demo-act``):
 
     router/        the fitted router (a ``probe router`` folder)
     act.json       the answer (``affprobe act``'s record)
@@ -109,15 +109,15 @@ def answer_demo_query(config: DemoActConfig | None = None) -> Path:
 
     config = config or DemoActConfig()
     report = Path(config.report)
-    store, sweep = report / "stores" / "tiny", report / "sweep"
-    if not (store / "manifest.json").is_file() or not (sweep / "results.csv").is_file():
-        raise FileNotFoundError(f"{report} holds no probing demo (stores/tiny and sweep); run "
+    store = report / "stores" / "tiny"
+    if not (store / "manifest.json").is_file():
+        raise FileNotFoundError(f"{report} holds no probing demo (stores/tiny); run "
                                 "`probe demo` first")
     segmenter = _segmenter(config)
     scenes = Path(config.scenes) if config.scenes else demo_scenes(progress=False)
     with output_folder(config.out, AFFPROBE_DEMO_ACT) as out:
         router = fit_router(open_store(store), out / "router",
-                            RouterConfig(layer="best", sweep=str(sweep), seed=DEMO_SEED))
+                            RouterConfig(layer="best", seed=DEMO_SEED))
         models = ModelsConfig(vla=router.model, router=str(out / "router"),
                               segmenter=str(segmenter))
         evaluation = []

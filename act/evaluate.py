@@ -1,25 +1,30 @@
-"""``affprobe act-eval``: the router and the decoder end to end, on scenes of known geometry.
+"""``affprobe act-eval``: the router and the decoder end to end, on scenes of known parts.
 
-Every held-out instruction of the router's phrase split (:func:`prompts.splits.held_out_phrasings`
-with the router's seed: 3 of each pair's 10 phrasings, never seen in fitting) is paired with
-``frames`` synthetic frames of its object (:mod:`affprobe.synth`, whose part masks and normals
-are exact). For each pair the VLA + router routes to a class, the decoder's maps collapse into
-that class's grasp packet, and three figures are scored:
+Every held-out instruction of the router's phrase split (the split ``router.json`` records:
+:mod:`act.eval_rows`; 3 of each pair's 10 phrasings, never seen in fitting; another ``--seed``
+is refused where its phrasings include any the router saw) is paired with ``frames`` frames of its
+object in a UMD-layout folder: a synthetic set (:mod:`affprobe.synth`, exact part masks and
+normals) or UMD with depth. For each pair the VLA + router routes to a class, the decoder's maps
+collapse into that class's grasp packet, and three figures are scored:
 
 * **routing accuracy**: the routed class is the instruction's affordance;
 * **on-part rate**: the packet exists and its contact pixel ``u_c`` lies on a part of the
   instruction's affordance (the ground-truth label at ``u_c``); a missing packet is a miss;
-* **normal error**: the angle between the packet's normal and the exact normal at ``u_c``
-  (degrees; over the packets with a normal where the exact normal is defined).
+* **normal error**: the angle between the packet's normal and the reference normal at ``u_c``
+  (degrees; over the packets with a normal where the reference is defined): the exact normals of
+  a synthetic set, else normals derived from depth as training derives them
+  (:mod:`act.eval_normals`).
 
 Each is also scored with an **oracle router** (the instruction's true affordance), which
 isolates the decoder's share of the error. The decoder runs once per frame. A ``decode``
 function may stand in for the decoder (``decode(dataset, frame) -> (probabilities [7, H, W],
 normals [H, W, 3])``), e.g. the exact maps, which check the scoring: oracle-routed, they score
-100 %, 100 % and 0 degrees.
+100 %, 100 % and 0 degrees against exact normals.
 
 Outputs (a folder of kind ``affprobe act-eval``): ``items.csv`` (one row per pair),
-``summary.json``, ``act_eval.{md,csv,tex}`` (overall), ``act_eval_classes.{md,csv,tex}`` (per
+``summary.json`` (with ``rows``: which phrasings and how many instructions and frames;
+``layer_choice``: what the router's layer was chosen on; ``normals``: what the normal error is
+measured against), ``act_eval.{md,csv,tex}`` (overall), ``act_eval_classes.{md,csv,tex}`` (per
 affordance), ``act_eval.png`` and ``REPORT.md``.
 
 Example (exact maps: the on-part point and the normal come straight from the ground truth):
@@ -42,6 +47,15 @@ import pandas as pd
 
 from act.answer import check_parts, load_actor
 from act.config import ActEvalConfig
+from act.eval_normals import NormalsReference, normals_reference
+from act.eval_rows import (
+    check_seed,
+    check_unseen,
+    layer_choice,
+    router_split,
+    rows_record,
+    rows_sentence,
+)
 from affprobe.figures import figure_and_axes, save_figure
 from affprobe.io import write_json, write_text
 from affprobe.kinds import AFFPROBE_ACT_EVAL
@@ -70,8 +84,8 @@ def eval_items(data: str | os.PathLike[str], seed: int, split: str = "test",
     """The dataset and its pairs: each held-out instruction (phrase split of ``seed``) with the
     first ``frames`` frames of its object in ``split`` (``all``: every instance)."""
 
-    if frames < 1:
-        raise ValueError(f"frames: expected at least 1, got {frames}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"--frames: expected a whole number >= 1, got {frames!r}")
     dataset = UMDDataset(data)
     held = held_out_phrasings(seed)
     items = []
@@ -82,12 +96,33 @@ def eval_items(data: str | os.PathLike[str], seed: int, split: str = "test",
         items += [EvalItem(frame, instruction) for frame in shown[:frames]]
     if not items:
         raise ValueError(f"{data}: no {split} frames of any object of the prompt set; pass a "
-                         "synthetic set (affprobe.synth) with those objects")
-    missing = [f for f in {i.frame for i in items} if f.normals_path is None]
-    if missing:
-        raise ValueError(f"{data}: frame {missing[0].rgb_path} has no exact normals; act-eval "
-                         "needs a synthetic set (affprobe.synth)")
+                         "UMD-layout folder (a synthetic set, or UMD with depth) with those "
+                         "objects")
     return dataset, items
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """What act-eval scores, checked before anything runs: the pairs, which rows they are,
+    and the normals the packets' normals are compared with."""
+
+    dataset: Any  # affprobe.umd.UMDDataset
+    items: list[EvalItem]
+    rows: dict[str, Any]  # act.eval_rows.rows_record
+    reference: NormalsReference
+
+
+def plan_eval(router: Any, data: str | os.PathLike[str], *, seed: int | None = None,
+              split: str = "test", frames: int = 1, train_config: Any = None) -> EvalPlan:
+    """The pairs of the router's held-out phrasings (``seed``: another phrase-split seed, refused
+    where its phrasings include any the router saw) and their normals reference."""
+
+    recorded = router_split(router)
+    seed = recorded.seed if seed is None else check_seed(seed)
+    dataset, items = eval_items(data, seed, split, frames)
+    check_unseen([i.instruction for i in items], recorded, seed, router)
+    reference = normals_reference(dataset, [i.frame for i in items], train_config)
+    return EvalPlan(dataset, items, rows_record(items, recorded, seed, split, frames), reference)
 
 
 def exact_maps(label: np.ndarray) -> np.ndarray:
@@ -106,8 +141,8 @@ def score_packet(probabilities: np.ndarray, normals: np.ndarray | None, task: st
                  label: np.ndarray, true_normals: np.ndarray, required: int,
                  tau: float) -> tuple[bool, float | None]:
     """``(on_part, normal_error_deg)`` of ``task``'s packet against the ground truth:
-    whether ``u_c`` lies on a part labelled ``required``, and the angle to the exact normal at
-    ``u_c`` (None without a packet, a normal, or an exact normal there)."""
+    whether ``u_c`` lies on a part labelled ``required``, and the angle to the reference normal
+    at ``u_c`` (None without a packet, a normal, or a reference normal there)."""
 
     packet = grasp_packet(probabilities, task, normals=normals, tau=tau)
     if not packet.found:
@@ -120,29 +155,47 @@ def score_packet(probabilities: np.ndarray, normals: np.ndarray | None, task: st
     return on_part, angle_deg(packet.normal, exact)
 
 
+Decode = Callable[[Any, Any], tuple[np.ndarray, np.ndarray | None]]
+
+
 def evaluate(actor: Any, data: str | os.PathLike[str], *, seed: int | None = None,
-             split: str = "test", frames: int = 1,
-             decode: Callable[[Any, Any], tuple[np.ndarray, np.ndarray | None]] | None = None,
+             split: str = "test", frames: int = 1, decode: Decode | None = None,
              ) -> pd.DataFrame:
     """One row per (held-out instruction, frame): the router's and the oracle's scores."""
-    seed = actor.router.seed if seed is None else seed
-    dataset, items = eval_items(data, seed, split, frames)
+    plan = plan_eval(actor.router, data, seed=seed, split=split, frames=frames,
+                     train_config=actor.train_config)
+    return score_plan(actor, plan, decode)
+
+
+def _frame_truth(plan: EvalPlan, frame: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's label map and reference normals, checked to be of one size."""
+    label, normals = plan.dataset.read_label(frame), plan.reference.read(plan.dataset, frame)
+    if normals.shape[:2] != label.shape:
+        raise ValueError(f"frame {frame.instance}_{frame.frame}: its {plan.reference.source} "
+                         f"normals are {normals.shape[1]}x{normals.shape[0]} but its label "
+                         f"{frame.label_path} is {label.shape[1]}x{label.shape[0]}")
+    return label, normals
+
+
+def score_plan(actor: Any, plan: EvalPlan, decode: Decode | None = None) -> pd.DataFrame:
+    """Score the plan's pairs (see :func:`evaluate`); the decoder runs once per frame."""
+    items = plan.items
     probs = np.concatenate([
         actor.route([(str(i.frame.rgb_path), i.instruction.text)
                      for i in items[k : k + actor.batch_size]])[0]
         for k in range(0, len(items), actor.batch_size)])
-    maps: dict[Any, tuple[np.ndarray, np.ndarray | None]] = {}
+    maps: dict[Any, tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]] = {}
     rows = []
     for item, row in zip(items, probs, strict=True):
         frame = item.frame
         if frame not in maps:
             if decode is not None:
-                maps[frame] = decode(dataset, frame)
+                decoded = decode(plan.dataset, frame)
             else:
-                prediction = actor.predict(dataset.read_rgb(frame))
-                maps[frame] = (prediction.probabilities, prediction.normals)
-        probabilities, normals = maps[frame]
-        label, true_normals = dataset.read_label(frame), dataset.read_normals(frame)
+                prediction = actor.predict(plan.dataset.read_rgb(frame))
+                decoded = (prediction.probabilities, prediction.normals)
+            maps[frame] = (*decoded, *_frame_truth(plan, frame))
+        probabilities, normals, label, true_normals = maps[frame]
         truth = item.instruction.affordance
         routed = actor.router.classes[int(np.argmax(row))]
         scores = {}
@@ -184,7 +237,15 @@ def _deg(value: float | None) -> str:
     return "–" if value is None or not np.isfinite(value) else f"{value:.1f}"
 
 
-def summary_table(summary: dict[str, dict[str, Any]]) -> Any:
+def _notes(summary: dict[str, Any]) -> list[str]:
+    """The oracle's note, and what the normal error is measured against (when known)."""
+    normals = summary.get("normals")
+    return [NOTE_ORACLE, *([normals["measured_against"]] if isinstance(normals, dict) else [])]
+
+
+def summary_table(summary: dict[str, Any]) -> Any:
+    """The overall table of a summary (:func:`summarise`, or :func:`run_act_eval`'s, whose
+    ``normals`` adds what the normal error is measured against)."""
     rows = [[label, f"{s['routing_accuracy']:.1f}", f"{s['on_part_rate']:.1f}",
              _deg(s["normal_error_mean"]), _deg(s["normal_error_median"]),
              str(s["queries"]), str(s["normals_scored"])]
@@ -192,11 +253,12 @@ def summary_table(summary: dict[str, dict[str, Any]]) -> Any:
                              ("oracle router", summary["oracle"]))]
     return Table(["Routing", "Routing acc. (%)", "On part (%)", "Normal err. mean (°)",
                   "Normal err. median (°)", "Queries", "Normals scored"], rows,
-                 caption="End-to-end: held-out instructions on synthetic scenes",
-                 align="lrrrrrr", notes=[NOTE_ORACLE])
+                 caption="End-to-end: the router's held-out instructions",
+                 align="lrrrrrr", notes=_notes(summary))
 
 
-def class_table(items: pd.DataFrame) -> Any:
+def class_table(items: pd.DataFrame, summary: dict[str, Any] | None = None) -> Any:
+    """Per required affordance (the notes as :func:`summary_table`'s)."""
     rows = []
     for name in AFFORDANCES:
         part = items[items["affordance"] == name]
@@ -210,7 +272,7 @@ def class_table(items: pd.DataFrame) -> Any:
     return Table(["Affordance", "Queries", "Routing acc. (%)", "On part (%)",
                   "On part, oracle (%)", "Normal err. (°)", "Normal err., oracle (°)"], rows,
                  caption="End-to-end by required affordance", align="lrrrrrr",
-                 notes=[NOTE_ORACLE])
+                 notes=_notes(summary or {}))
 
 
 def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
@@ -236,33 +298,42 @@ def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
 
 
 def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
-                 decode: Callable[..., Any] | None = None, note: str = "") -> dict[str, Any]:
-    """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary."""
+                 decode: Decode | None = None, note: str = "") -> dict[str, Any]:
+    """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary
+    (:func:`summarise`'s, with ``seed``, ``rows``, ``layer_choice`` and ``normals``)."""
 
     UMDDataset(config.data)  # a missing data folder: one error, before any output
-    check_parts(config)
+    router, train_config = check_parts(config)
+    plan = plan_eval(router, config.data, seed=config.seed, split=config.split,
+                     frames=config.frames, train_config=train_config)
     with output_folder(out, AFFPROBE_ACT_EVAL) as folder:
         actor = load_actor(config)
-        seed = actor.router.seed if config.seed is None else config.seed
-        items = evaluate(actor, config.data, seed=seed, split=config.split,
-                         frames=config.frames, decode=decode)
-        summary = summarise(items)
+        items = score_plan(actor, plan, decode)
+        summary = {**summarise(items), "seed": plan.rows["seed"], "rows": plan.rows,
+                   "layer_choice": layer_choice(actor.router),
+                   "normals": plan.reference.record()}
         write_text(folder / "items.csv", items.to_csv(index=False))
-        overall, classes = summary_table(summary), class_table(items)
+        overall, classes = summary_table(summary), class_table(items, summary)
         overall.write(folder, "act_eval")
         classes.write(folder, "act_eval_classes")
         save_figure(plot_act_eval(items), folder / "act_eval.png")
-        write_json(folder / "summary.json", {"seed": seed, **summary, "models": actor.models})
-        lines = ["# End-to-end evaluation (affprobe act-eval)", ""]
-        if note:
-            lines += [note, ""]
-        lines += [f"{len(items)} pairs: the held-out phrasings of the router's phrase split "
-                  f"(seed {seed}) x {config.frames} {config.split} frame(s) of each object of "
-                  f"`{config.data}`; router layer {actor.router.layer}.", "",
-                  overall.markdown(), *[f"_{n}_" for n in overall.notes], "",
-                  classes.markdown(), "", "![on-part rate and normal error](act_eval.png)", ""]
-        write_text(folder / "REPORT.md", "\n".join(lines))
-        mark_folder(folder, AFFPROBE_ACT_EVAL, config, seed=seed, summary=summary,
-                    models=actor.models)
+        write_json(folder / "summary.json", {**summary, "models": actor.models})
+        write_text(folder / "REPORT.md", _report(summary, plan, config, overall, classes, note))
+        mark_folder(folder, AFFPROBE_ACT_EVAL, config, seed=plan.rows["seed"],
+                    summary=summary, models=actor.models)
     return summary
 
+
+def _report(summary: dict[str, Any], plan: EvalPlan, config: ActEvalConfig, overall: Any,
+            classes: Any, note: str) -> str:
+    """``REPORT.md``: which rows, what the layer was chosen on, what the normals are."""
+    choice = summary["layer_choice"]
+    lines = ["# End-to-end evaluation (affprobe act-eval)", ""]
+    if note:
+        lines += [note, ""]
+    lines += [f"{rows_sentence(plan.rows, config.data)}.", "",
+              f"Router layer {choice['layer']}; how it was chosen: {choice['chosen_on']}", "",
+              plan.reference.describe(), "",
+              overall.markdown(), *[f"_{n}_" for n in overall.notes], "",
+              classes.markdown(), "", "![on-part rate and normal error](act_eval.png)", ""]
+    return "\n".join(lines)

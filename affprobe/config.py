@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Callable, Iterable, Sequence
@@ -43,6 +44,7 @@ def option(
     cli: bool = True,
     required: bool = False,
     default_factory: Callable[[], Any] | None = None,
+    interval: str | None = None,
 ) -> Any:
     """A dataclass field that carries its command-line flag.
 
@@ -56,7 +58,12 @@ def option(
         cli: False keeps the field off the command line (set from Python only).
         required: the flag must be given.
         default_factory: for a nested config field.
+        interval: the range a number (or each number of a tuple) must lie in, written as in
+            mathematics: ``"(0, 1)"``, ``"[0, inf)"``, ``"(0, 10]"``; :func:`check_numbers`
+            enforces it (and finiteness of every float field, with or without an interval).
     """
+    if interval is not None:
+        Interval.parse(interval)  # a malformed interval fails where it is declared
     metadata = {
         "help": help,
         "metavar": metavar,
@@ -65,6 +72,7 @@ def option(
         "flag": flag,
         "cli": cli,
         "required": required,
+        "interval": interval,
     }
     if default_factory is not None:
         return field(default_factory=default_factory, metadata=metadata)
@@ -108,6 +116,79 @@ def float_list(text: str) -> tuple[float, ...]:
     except ValueError:
         message = f"expected comma-separated numbers, got {text!r}"
         raise argparse.ArgumentTypeError(message) from None
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A range of numbers, open or closed at each end (``"(0, 1]"``)."""
+
+    low: float
+    high: float
+    low_open: bool
+    high_open: bool
+
+    @classmethod
+    def parse(cls, text: str) -> Interval:
+        """``"(0, 1]"`` -> ``Interval(0.0, 1.0, True, False)``; ``inf`` and ``-inf`` allowed."""
+        body = text.strip()
+        try:
+            low, high = (float(part) for part in body[1:-1].split(","))
+        except ValueError:
+            low = high = math.nan
+        if body[:1] not in "([" or body[-1:] not in ")]" or not low <= high:
+            raise ValueError(f"interval {text!r}: expected the form '(low, high]'")
+        return cls(low, high, body[0] == "(", body[-1] == ")")
+
+    def __contains__(self, value: float) -> bool:
+        above = value > self.low if self.low_open else value >= self.low
+        below = value < self.high if self.high_open else value <= self.high
+        return above and below
+
+    def __str__(self) -> str:
+        def end(x: float) -> str:
+            return "inf" if x == math.inf else "-inf" if x == -math.inf else f"{x:g}"
+
+        return (f"{'(' if self.low_open else '['}{end(self.low)}, {end(self.high)}"
+                f"{')' if self.high_open else ']'}")
+
+
+def _numbers(value: Any) -> list[Any]:
+    items = value if isinstance(value, (tuple, list)) else (value,)
+    return [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
+
+
+def check_numbers(config: Any) -> None:
+    """Every number of ``config`` (nested configs too) finite and inside its field's interval.
+
+    A ``ValueError`` names the flag, the range and the value. Call it first in ``validate()``.
+
+    Example:
+        >>> @dataclass
+        ... class Fit:
+        ...     tau: float = option(0.5, help="threshold", interval="(0, 1)")
+        ...     lr: float = option(1e-3, help="learning rate")
+        >>> check_numbers(Fit(tau=2.0))
+        Traceback (most recent call last):
+        ...
+        ValueError: --tau: expected a number in (0, 1), got 2.0
+        >>> check_numbers(Fit(lr=float("nan")))
+        Traceback (most recent call last):
+        ...
+        ValueError: --lr: expected a finite number, got nan
+    """
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_numbers(value)
+            continue
+        flag = "--" + (f.metadata.get("flag") or f.name.replace("_", "-"))
+        interval = f.metadata.get("interval")
+        for number in _numbers(value):
+            if not math.isfinite(number):
+                raise ValueError(f"{flag}: expected a finite number, got {number}")
+            if interval is not None and number not in Interval.parse(interval):
+                raise ValueError(f"{flag}: expected a number in {Interval.parse(interval)}, "
+                                 f"got {number}")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,10 @@ import argparse
 from affprobe.config import add_config_arguments, config_from_arguments
 from probing.config import RouterConfig
 
+SWEEP_GONE = ("--sweep is no longer read: --layer best chooses the layer on validation "
+              "phrasings carved from the store's training phrasings (a sweep's numbers are "
+              "test-phrasing accuracies); drop --sweep")
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -19,18 +23,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Fit the linear (or MLP) probe on the full condition of one layer of an "
         "activation store, on the seed's phrase-split training rows, score it on the held-out "
         "phrasings, and write a self-describing router folder (router.json, "
-        "weights.safetensors, run.json). --layer best takes the layer of highest mean "
-        "full-condition accuracy from a sweep of the store (--sweep).",
+        "weights.safetensors, run.json). --layer best chooses the layer on validation "
+        "phrasings carved from the training phrasings (the probe fitted on the other training "
+        "rows at every layer), so the test phrasings it is scored on play no part in the "
+        "choice.",
     )
     parser.add_argument("--store", required=True, metavar="DIR", help="an activation store")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="the router folder: new, empty, or one that probe router made")
+    parser.add_argument("--sweep", help=argparse.SUPPRESS)  # gone: refused with why, in _run
     spec = add_config_arguments(parser, RouterConfig)
     parser.set_defaults(func=lambda args: _run(args, config_from_arguments(spec, args)))
 
 
 def _run(args: argparse.Namespace, config: RouterConfig) -> int:
     from probing.router import fit_router  # lazy: keeps `probe --help` fast (torch)
+
+    if args.sweep is not None:
+        raise ValueError(SWEEP_GONE)
 
     print(fit_router(args.store, args.out, config).describe())
     return 0

@@ -37,6 +37,9 @@ from probing.vocab import PROBES, at_least, check_probe
 from prompts.splits import SPLIT_KINDS
 
 LAYER_SPEC_HELP = "all, last, a list 0,15,28 or an inclusive range 10:20"
+MIXED_HELP = ("compare stores extracted with different settings that change the states (image "
+              "transform, pooling, dtype, prompt format, layer convention); the difference is "
+              "noted under every table and figure")
 
 
 def _layer_list(spec: str) -> list[int]:
@@ -106,6 +109,9 @@ class SweepConfig:
         threads: torch CPU threads while fitting; None = one on CPU for hidden size < 512 or on
             machines with 2 cores or fewer (where thread synchronisation costs more than it
             gains), else torch's default.
+        allow_mixed: sweep stores whose extraction differs in what changes the states (image
+            transform, pooling, dtype, prompt format, ...: :mod:`probing.comparability`); the
+            differences go into ``run.json`` and under every table and figure of the report.
         linear, mlp: the probes' hyper-parameters.
     """
 
@@ -138,6 +144,7 @@ class SweepConfig:
         help="torch CPU threads while fitting (default: one on CPU for hidden size < 512 or "
         "with 2 cores or fewer, else torch's)",
     )
+    allow_mixed: bool = option(False, help=MIXED_HELP)
     linear: LinearSettings = nested(LinearSettings)
     mlp: MLPSettings = nested(MLPSettings)
 
@@ -174,7 +181,15 @@ class SweepConfig:
 
 @dataclass
 class ReportConfig:
-    """What a report shows; written to its ``run.json``."""
+    """What a report shows; written to its ``run.json``.
+
+    Attributes:
+        probe: the probe of Fig. 5 and Tab. 6.
+        control: the control model, first in Tab. 6 and the plots (None: the sweeps' order).
+        note: a paragraph under the plots; title: the first heading.
+        allow_mixed: report stores whose extraction differs in what changes the states
+            (:mod:`probing.comparability`), the difference noted under every table and figure.
+    """
 
     probe: str = option("linear", choices=PROBES, help="the probe of Fig. 5 and Tab. 6")
     control: str | None = option(
@@ -186,6 +201,7 @@ class ReportConfig:
     title: str = option(
         "Affordance probing report", metavar="TEXT", help="the first heading of REPORT.md"
     )
+    allow_mixed: bool = option(False, help=MIXED_HELP)
 
     def validate(self) -> ReportConfig:
         check_probe(self.probe)
@@ -211,7 +227,8 @@ class RunConfig:
         extract: the extraction settings of both models (``run`` sets each one's ``model``,
             ``checkpoint`` and ``out``, and gives the control the model's image transform).
         sweep: the sweep settings (default: linear and MLP probes, ``device="auto"``).
-        report: the report settings (``run`` sets its ``control``).
+        report: the report settings (``run`` sets its ``control``, and its ``allow_mixed`` to
+            the sweep's).
     """
 
     model: str = option("tiny", required=True, metavar=MODEL_METAVAR, help="the model probed")
@@ -234,7 +251,8 @@ class RunConfig:
         ExtractConfig, prefix="", exclude=("model", "out", "checkpoint")
     )
     sweep: SweepConfig = nested(_run_sweep, prefix="")
-    report: ReportConfig = nested(ReportConfig, prefix="report-", exclude=("control",))
+    report: ReportConfig = nested(ReportConfig, prefix="report-",
+                                  exclude=("control", "allow_mixed"))
 
     def models(self) -> list[tuple[str, str | None]]:
         """``(model, checkpoint)`` of the model and, if given, the control and the text
@@ -281,24 +299,33 @@ class RouterConfig:
     """What ``probe router`` fits; written to the router folder's ``run.json``.
 
     Attributes:
-        layer: a ``hidden_states`` index, or ``best``: the layer of ``sweep`` with the highest
-            mean full-condition accuracy of ``probe`` for the store's model (ties to the lower).
+        layer: a ``hidden_states`` index, or ``best``: the layer of highest mean validation
+            accuracy of ``probe`` on validation phrasings carved from the seed's training
+            phrasings (:mod:`probing.layer_choice`), ties to the lower; the test phrasings are
+            not used.
         probe: ``linear`` or ``mlp``, with the sweep's settings (``linear``, ``mlp``).
-        seed: the phrase split (held-out phrasings) and the MLP's initialisation.
-        sweep: a sweep folder of the store, or a ``probe run`` folder holding one (``best``).
+        seed: the phrase split (held-out test phrasings) and the MLP's initialisation.
+        validation_phrasings: with ``best``, the training phrasings of each pair held out for
+            validation in each draw.
+        validation_seeds: with ``best``, one draw of the validation phrasings per seed.
         device: where the probe is fitted.
     """
 
     layer: str = option("best", required=True, parse=argument_type(check_router_layer),
                         metavar="N|best",
-                        help="the hidden_states index the router reads, or best: the sweep's "
-                        "layer of highest mean full-condition accuracy (needs --sweep)")
+                        help="the hidden_states index the router reads, or best: the layer of "
+                        "highest validation accuracy, on phrasings carved from the training "
+                        "phrasings (the test phrasings stay unseen)")
     probe: str = option("linear", choices=PROBES, help="the router's probe")
     seed: int = option(42, metavar="SEED",
                        help="the phrase split it is fitted and scored on (and the MLP's init)")
-    sweep: str | None = option(
-        None, metavar="DIR",
-        help="with --layer best: the store's sweep folder, or a probe run folder holding one",
+    validation_phrasings: int = option(
+        2, metavar="N",
+        help="with --layer best: training phrasings of each pair held out for validation",
+    )
+    validation_seeds: tuple[int, ...] = option(
+        (1, 2, 3), metavar="LIST",
+        help="with --layer best: one draw of the validation phrasings per seed",
     )
     device: str = option("cpu", parse=parse_device, metavar=DEVICE_METAVAR,
                          help="where the probe is fitted")
@@ -307,6 +334,7 @@ class RouterConfig:
 
     def __post_init__(self) -> None:
         self.layer = str(self.layer).strip()
+        self.validation_seeds = tuple(int(s) for s in self.validation_seeds)
 
     @property
     def fixed_layer(self) -> int | None:
@@ -317,11 +345,11 @@ class RouterConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
         check_router_layer(self.layer)
         check_probe(self.probe)
-        if self.layer == "best" and not self.sweep:
-            raise ValueError("layer best reads a sweep: pass --sweep DIR (the store's sweep "
-                             "folder, or a probe run folder)")
-        if self.layer != "best" and self.sweep:
-            raise ValueError(f"--sweep is read only with --layer best (got --layer {self.layer})")
+        at_least("validation_phrasings", self.validation_phrasings, 1)
+        seeds = self.validation_seeds
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"validation seeds must be distinct and at least one, got "
+                             f"{list(seeds)}")
         check_device(self.device)
         self.linear.validate()
         self.mlp.validate()

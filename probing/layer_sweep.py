@@ -24,6 +24,7 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -33,6 +34,7 @@ from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.io import run_info
 from affprobe.kinds import PROBE_SWEEP
 from affprobe.runfolder import mark_folder, output_folder
+from probing.comparability import check_extraction, extraction_settings, store_extraction
 from probing.config import SweepConfig, parse_layers
 from probing.probes.linear import fit_linear_stack
 from probing.probes.mlp import fit_mlp_stack
@@ -47,17 +49,27 @@ from probing.results import (
     summarise,
 )
 from probing.samples import ordered_conditions
-from probing.stats import control_labels, macro_f1, majority_chance
+from probing.stats import (
+    CEILING_RULE,
+    control_labels,
+    image_only_ceiling,
+    macro_f1,
+    majority_chance,
+)
 from probing.store import SAMPLE_SET_KEYS, Store, memmap_states, open_store
 from prompts.splits import SPLIT_KINDS, split_samples
 
 
-def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
+def load_stores(paths: Sequence[str | os.PathLike[str] | Store],
+                allow_mixed: bool = False) -> list[Store]:
     """Open stores, verify their files (:meth:`Store.verify`) and check that they can be swept
     together.
 
     One store per model; all must come from the same prompt set and image set (manifest
-    ``prompt_set_hash``, ``image_set_hash``) and list the same samples in the same order.
+    ``prompt_set_hash``, ``image_set_hash``) and list the same samples in the same order, and
+    the stores showing images must be extracted alike (:func:`~probing.comparability.
+    check_extraction`: image transform, pooling, dtype, prompt format, ...) unless
+    ``allow_mixed``.
     """
     if not paths:
         raise ValueError("no stores given")
@@ -89,6 +101,7 @@ def load_stores(paths: Sequence[str | os.PathLike[str] | Store]) -> list[Store]:
                 )
         if not store.conditions:
             raise ValueError(f"store {store.path} has no condition files")
+    check_extraction([store_extraction(s) for s in stores], allow_mixed)
     return stores
 
 
@@ -265,21 +278,41 @@ def _swept(plan: Plan) -> list[dict]:
     ]
 
 
+def _store_record(store: Store) -> dict[str, Any]:
+    """What the sweep's ``run.json`` records of a store: where, its conditions, sample set and
+    layers, and how it was extracted (``extraction``: :mod:`probing.comparability`)."""
+    extraction = extraction_settings(store.manifest)
+    return {
+        "model": store.model,
+        "path": str(store.path),
+        "conditions": store.conditions,
+        **{k: store.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers", "pooling")},
+        "image_transform": extraction["image_transform"],
+        "extraction": extraction,
+    }
+
+
+def ceiling_record(index: pd.DataFrame, task: Task, config: SweepConfig) -> dict[str, Any]:
+    """The best image_only accuracy the split allows, per seed (:func:`~probing.stats.
+    image_only_ceiling`), as ``run.json`` records it."""
+    return {
+        "rule": CEILING_RULE,
+        "by_seed": {str(seed): image_only_ceiling(index, task.test[i])
+                    for i, seed in enumerate(config.seeds)},
+    }
+
+
 def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: Task,
                 iterations: dict):
+    extra = {}
+    if any("image_only" in s.conditions for s in stores):
+        extra["image_only_ceiling"] = ceiling_record(stores[0].index, task, config)
     return run_info(
         asdict(config),
         kind=PROBE_SWEEP,
-        stores=[
-            {
-                "model": s.model,
-                "path": str(s.path),
-                "conditions": s.conditions,
-                **{k: s.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers", "pooling",
-                                                  "image_transform")},
-            }
-            for s in stores
-        ],
+        stores=[_store_record(s) for s in stores],
+        mixed_extraction=check_extraction([store_extraction(s) for s in stores], True),
+        **extra,
         swept=_swept(plan),
         classes=[int(c) for c in task.classes],
         iterations=iterations,
@@ -316,7 +349,7 @@ def _sweep(stores: Sequence[str | os.PathLike[str] | Store], out: Path | None,
            config: SweepConfig, progress: bool) -> SweepResult:
     from tqdm.auto import tqdm
 
-    stores = load_stores(stores)
+    stores = load_stores(stores, config.allow_mixed)
     task = Task.build(stores[0].index, config)
     plan = _plan(stores, config)
     if out is not None:  # the folder is a sweep's from the start; its tables are recorded last

@@ -111,7 +111,8 @@ def run(config: RunConfig, *, progress: bool = True) -> Path:
                          config.extract.trust_remote_code)
         _check_layers(config.sweep, found)
         resolved.append(found)
-    report = dataclasses.replace(config.report, control=config.control)
+    report = dataclasses.replace(config.report, control=config.control,
+                                 allow_mixed=config.sweep.allow_mixed)
     main = is_main_process()  # under torchrun, rank 0 owns the folder
     with output_folder(config.out, PROBE_RUN, lock=main) as out:
         if main:

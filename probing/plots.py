@@ -8,7 +8,8 @@
 
 Both take a :class:`~probing.results.SweepResult` (or its ``summary`` / ``delta`` table), draw into
 ``ax`` when given (else a new figure) and return the matplotlib ``Figure``; ``path=`` also writes
-it as a PNG (atomically).
+it as a PNG (atomically), ``note=`` writes a footnote under the axes (the report's note on stores
+extracted differently).
 
 Example:
     >>> fig = plot_accuracy_by_layer(sweep_result)
@@ -23,6 +24,7 @@ Example:
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Sequence
 from typing import Any
 
@@ -56,9 +58,19 @@ def _axes(ax: Any, n_panels: int, width: float) -> tuple[Any, list[Any]]:
     return fig, axes
 
 
-def _finish(fig: Any, path: str | os.PathLike[str] | None) -> Any:
+def add_footnote(fig: Any, note: str | None, width: int = 110) -> Any:
+    """Write ``note`` under the figure's axes (wrapped at ``width`` characters); saved with
+    ``bbox_inches="tight"`` the figure grows to hold it."""
+    if note:
+        fig.text(0.01, 0.0, textwrap.fill(note, width), fontsize=7, ha="left", va="top",
+                 color="#444444")
+    return fig
+
+
+def _finish(fig: Any, path: str | os.PathLike[str] | None, note: str | None = None) -> Any:
+    add_footnote(fig, note)
     if path is not None:
-        save_figure(fig, path)
+        save_figure(fig, path, **({"bbox_inches": "tight"} if note else {}))
     return fig
 
 
@@ -73,10 +85,12 @@ def plot_accuracy_by_layer(
     *,
     ax: Any = None,
     path: str | os.PathLike[str] | None = None,
+    note: str | None = None,
 ) -> Any:
     """Accuracy (%) against layer per condition, one panel per model (Fig. 5 left).
 
     ``ax``: one axes per model (a single axes for one model); default: a new figure.
+    ``note``: a footnote under the axes (:func:`add_footnote`).
     """
     summary = _table(data, "summary")
     rows = summary[(summary["probe"] == probe)]
@@ -107,7 +121,7 @@ def plot_accuracy_by_layer(
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    return _finish(fig, path)
+    return _finish(fig, path, note)
 
 
 def plot_delta_by_layer(
@@ -117,8 +131,10 @@ def plot_delta_by_layer(
     *,
     ax: Any = None,
     path: str | os.PathLike[str] | None = None,
+    note: str | None = None,
 ) -> Any:
-    """Delta(l) (points) per model with its 95% interval band (Fig. 5 right)."""
+    """Delta(l) (points) per model with its 95% interval band (Fig. 5 right); ``note``: a
+    footnote under the axes."""
     delta = _table(data, "delta")
     rows = delta[delta["probe"] == probe]
     if rows.empty:
@@ -147,4 +163,4 @@ def plot_delta_by_layer(
     ax.set_ylabel("Δ (accuracy points)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _finish(fig, path)
+    return _finish(fig, path, note)

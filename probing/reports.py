@@ -17,7 +17,10 @@ set; no model twice) and writes into ``out``::
 
 Markdown and LaTeX tables show percentages; the CSV tables hold the same numbers unformatted.
 Every table states its std convention (the sample std over seeds, ddof 1): a note line under the
-Markdown table, the end of the LaTeX caption. Models appear in the order of
+Markdown table, the end of the LaTeX caption. Tab. 6 also states the image_only ceiling its split
+allows (:func:`ceiling_text`). Stores extracted differently (:mod:`probing.comparability`) are
+refused unless ``ReportConfig.allow_mixed``; then every table and figure carries the difference
+(:func:`mixed_lines`). Models appear in the order of
 :func:`model_order`: the control (``ReportConfig.control``) first, text-only models last.
 The sweeps' CSVs are verified as they are read (:func:`~probing.results.load_sweep`) and checked
 to hold every row the sweeps ran (:func:`~probing.results.check_complete`) before the report
@@ -44,15 +47,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from affprobe.figures import save_figure
 from affprobe.io import write_text
 from affprobe.kinds import PROBE_REPORT
 from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
+from probing.comparability import check_extraction, differences, mixed_note, recorded_extraction
 from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
 from probing.results import SweepResult, check_complete, load_sweep, text_only_models
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS
+from probing.transforms import canonical_record
 
 DELTA_LABEL = "Delta (full - instruction_only)"
 
@@ -297,10 +301,12 @@ def linear_vs_mlp(
     return display, numbers_frame
 
 
-def _table(frame: pd.DataFrame, caption: str, note: str) -> Table:
-    """A table whose LaTeX caption ends with ``note`` (the std convention); in Markdown the
-    caption and the note are lines under the table (:func:`_markdown`)."""
-    return frame_table(frame, f"{caption} {note}", notes=[caption, note])
+def _table(frame: pd.DataFrame, caption: str, *notes: str) -> Table:
+    """A table whose LaTeX caption ends with ``notes`` (the std convention, and the note on
+    stores extracted differently when there is one); in Markdown the caption and each note are
+    lines under the table (:func:`_markdown`)."""
+    notes = tuple(n for n in notes if n)
+    return frame_table(frame, " ".join((caption, *notes)), notes=[caption, *notes])
 
 
 def _markdown(table: Table) -> str:
@@ -327,6 +333,29 @@ def _chance_text(tables: SweepResult, probe: str) -> str:
     )
 
 
+def ceiling_text(tables: SweepResult) -> str:
+    """The image_only ceiling the split allows (:func:`~probing.stats.image_only_ceiling`, as
+    the sweep recorded it), for the note under Tab. 6; empty when no sweep recorded one."""
+    record = next((r["image_only_ceiling"] for r in tables.runs if "image_only_ceiling" in r),
+                  None)
+    if not record or not record.get("by_seed"):
+        return ""
+    values = list(record["by_seed"].values())
+    seeds = ", ".join(record["by_seed"])
+    value = (_pct(values[0]) if len(set(values)) == 1
+             else f"{_pct(float(np.mean(values)))} (seeds from {_pct(min(values))} to "
+             f"{_pct(max(values))})")
+    split = tables.runs[0]["config"].get("split")
+    return (f"Ceiling: image_only can reach at most {value}% under this {split} split (seeds "
+            f"{seeds}): {record['rule']}.")
+
+
+def mixed_lines(tables: SweepResult) -> list[str]:
+    """How the swept stores showing images differ in their extraction, one line per field
+    (:func:`~probing.comparability.differences`, from the sweeps' run records)."""
+    return differences([recorded_extraction(s) for r in tables.runs for s in r.get("stores", [])])
+
+
 def _shown(path: str, out: Path) -> str:
     """``path`` relative to the report folder when it lies inside it, else as given."""
     try:
@@ -345,7 +374,7 @@ def _setup_lines(tables: SweepResult, out: Path) -> list[str]:
                     f"{', '.join(store.get('conditions', []))}")
             if store.get("pooling"):
                 line += f", pooling `{store['pooling']}`"
-            transform = store.get("image_transform")
+            transform = canonical_record(store.get("image_transform"))
             if transform and set(store.get("conditions", [])) != {"instruction_only"}:
                 ops = "; ".join(transform["ops"]) or "none: the processor's own sizing"
                 line += f", image transform `{transform['name']}` ({ops})"
@@ -395,6 +424,8 @@ def check_report_source(tables: SweepResult, config: ReportConfig) -> None:
     holding the probe of Fig. 5 and Tab. 6 and the control model, if one is named."""
     check_complete(tables)
     where = ", ".join("in memory" if f is None else str(f) for f in tables.folders)
+    stores = [recorded_extraction(s) for r in tables.runs for s in r.get("stores", [])]
+    check_extraction(stores, config.allow_mixed, f"the stores swept in {where}")
     if config.probe not in tables.probes:
         raise ValueError(f"no {config.probe!r} probe in {where}: {tables.probes}")
     if config.control is not None and config.control not in tables.models:
@@ -403,9 +434,10 @@ def check_report_source(tables: SweepResult, config: ReportConfig) -> None:
 
 
 def _report_tables(
-    tables: SweepResult, probe: str, models: list[str]
+    tables: SweepResult, probe: str, models: list[str], mixed: str = ""
 ) -> list[tuple[str, str, Table, pd.DataFrame]]:
-    """``(heading, file name, table, numbers)`` of every table of the report, in order."""
+    """``(heading, file name, table, numbers)`` of every table of the report, in order;
+    ``mixed``: the note on stores extracted differently, under every table."""
     note = std_note(tables)
     chance = _chance_text(tables, probe)
     text = text_only_models(tables.summary)
@@ -413,7 +445,9 @@ def _report_tables(
     out = []
     t6, numbers = table6(tables, probe, vla)
     caption = f"Last-layer {probe}-probe accuracy (%). {chance}"
-    out.append(("Table 6: last layer", "table6", _table(t6, caption, note), numbers))
+    ceiling = ceiling_text(tables) if "image_only" in set(t6["condition"]) else ""
+    out.append(("Table 6: last layer", "table6", _table(t6, caption, ceiling, note, mixed),
+                numbers))
     baseline = text_baseline(tables, probe, models)
     if baseline is not None:
         caption = (
@@ -421,16 +455,16 @@ def _report_tables(
             "accuracy (%) on the instructions alone, at its best layer (argmax of the mean, "
             f"ties to the lower layer) and its last, beside the VLAs' instruction_only. {chance}"
         )
-        out.append(("Text-only baseline", "text_baseline", _table(baseline[0], caption, note),
-                    baseline[1]))
+        out.append(("Text-only baseline", "text_baseline",
+                    _table(baseline[0], caption, note, mixed), baseline[1]))
     best, numbers = best_layers(tables, models)
     caption = ("Best layers (accuracy %, Delta in points with its 95% interval and paired "
                "permutation p-value).")
-    out.append(("Best layers", "best_layers", _table(best, caption, note), numbers))
+    out.append(("Best layers", "best_layers", _table(best, caption, note, mixed), numbers))
     versus = linear_vs_mlp(tables, models)
     if versus is not None:
         caption = "Linear vs MLP probe at the last layer (%)."
-        out.append(("Linear vs MLP", "linear_vs_mlp", _table(versus[0], caption, note),
+        out.append(("Linear vs MLP", "linear_vs_mlp", _table(versus[0], caption, note, mixed),
                     versus[1]))
     return out
 
@@ -443,19 +477,21 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
             remove_temporaries(folder)
     probe = config.probe
     models = model_order(tables, config.control)
+    mixed = mixed_note(mixed_lines(tables))
     figures = []
     for p in [probe] + [q for q in tables.probes if q != probe]:
         suffix = "" if p == probe else f"_{p}"
         name = f"accuracy_by_layer{suffix}.png"
-        save_figure(plot_accuracy_by_layer(tables.summary, p, models), out / name)
+        plot_accuracy_by_layer(tables.summary, p, models, path=out / name, note=mixed)
         figures.append((name, f"Fig. 5 left: accuracy by layer ({p})"))
         if not tables.delta[tables.delta["probe"] == p].empty:
             name = f"delta_by_layer{suffix}.png"
-            save_figure(plot_delta_by_layer(tables.delta, p, models), out / name)
+            plot_delta_by_layer(tables.delta, p, models, path=out / name, note=mixed)
             figures.append((name, f"Fig. 5 right: Delta by layer ({p})"))
+    under = ["", mixed] if mixed else []  # the figures' footnote, in REPORT.md too
 
     md = [f"# {config.title}", ""]
-    md += [f"![{alt}]({name})" for name, alt in figures[:2]]
+    md += [f"![{alt}]({name})" for name, alt in figures[:2]] + under
     md.append("")
     if config.note:
         md += [f"> {config.note}", ""]
@@ -466,11 +502,12 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
         "interval over test items.",
         "",
     ]
-    for heading, name, table, numbers in _report_tables(tables, probe, models):
+    for heading, name, table, numbers in _report_tables(tables, probe, models, mixed):
         _write_table(out, name, table, numbers)
         md += [f"## {heading}", "", _markdown(table)]
     if len(figures) > 2:
-        md += ["## More plots", ""] + [f"![{alt}]({name})" for name, alt in figures[2:]] + [""]
+        md += ["## More plots", ""] + [f"![{alt}]({name})" for name, alt in figures[2:]]
+        md += [*under, ""]
     md += ["## Setup", "", *_setup_lines(tables, out), ""]
     md += [
         "Tables as Markdown, CSV and LaTeX are in `tables/`; the sweep's own CSVs "

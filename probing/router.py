@@ -2,14 +2,17 @@
 
 :func:`fit_router` fits one of the toolkit's probes (:mod:`probing.probes`, the sweep's settings
 and standardisation) on the ``full`` states of one layer of a store, on the seed's phrase-split
-training rows, scores it on the held-out phrasings, and writes a self-describing router folder
-(``probe router``; ``docs/probing.md``, "Router"):
+training rows, scores it on the held-out test phrasings, and writes a self-describing router
+folder (``probe router``; ``docs/probing.md``, "Router"). ``--layer best`` chooses the layer on
+validation phrasings carved from the training phrasings (:mod:`probing.layer_choice`), so the
+test phrasings it is scored on played no part in the choice:
 
 ``router.json``          the classes (names and taxonomy ids, in probability order), the layer,
                          pooling and image transform, the VLA's name, config hash and weights
                          fingerprint (from the store's manifest), the probe and its settings,
                          the phrase-split accuracy and its seed, the split's sizes, the store,
-                         how the layer was chosen, and the size and SHA-256 of the weights;
+                         how the layer was chosen (``layer_choice``, with its one-line
+                         ``summary``), and the size and SHA-256 of the weights;
 ``weights.safetensors``  ``mean`` and ``scale`` (the standardisation), then ``coef`` ``[K, d]``
                          and ``intercept`` ``[K]`` (linear) or ``w1`` ``[d, H]``, ``b1``, ``w2``
                          ``[H, K]``, ``b2`` (MLP);
@@ -45,21 +48,22 @@ import torch
 from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.errors import AffprobeError, CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
-from affprobe.kinds import PROBE_ROUTER, PROBE_SWEEP
+from affprobe.kinds import PROBE_ROUTER
 from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from affprobe.taxonomy import ID_TO_AFFORDANCE
 from affprobe.weights import load_safetensors
 from probing.config import RouterConfig
 from probing.extract.query import Query, query_states
+from probing.layer_choice import choice_summary, choose_layer, validation_masks
 from probing.layer_sweep import make_splits
 from probing.probes.linear import fit_linear_stack
 from probing.probes.mlp import fit_mlp_stack
-from probing.results import load_sweep
 from probing.store import Store, check_record, file_record, memmap_states, open_store
+from probing.transforms import canonical_name
 from probing.vocab import POOLS, PROBES
 
-__all__ = ["ModelMismatchError", "Router", "fit_router", "load_router", "query_states",
-           "save_router", "select_layer"]
+__all__ = ["ModelMismatchError", "Router", "choose_layer", "fit_router", "load_router",
+           "query_states", "save_router"]
 
 ROUTER_FILE = "router.json"
 WEIGHTS_FILE = "weights.safetensors"
@@ -126,6 +130,7 @@ class Router:
         self.classes = tuple(str(c) for c in self.classes)
         self.class_ids = tuple(int(i) for i in self.class_ids)
         self.layer, self.seed, self.accuracy = int(self.layer), int(self.seed), float(self.accuracy)
+        self.image_transform = canonical_name(str(self.image_transform))
         self.weights = {k: np.asarray(v) for k, v in self.weights.items()}
         self._check()
 
@@ -221,12 +226,12 @@ class Router:
         return self.predict_proba(states)
 
     def describe(self) -> str:
-        """One line: the folder, the probe, the VLA and layer (and why that layer), and the
-        phrase-split accuracy (what ``probe router`` prints)."""
-        why = self.details.get("layer_choice", {}).get("rule", "given")
-        return (f"{self.path}: {self.probe} router of {self.model} at layer {self.layer} "
-                f"({why}); phrase-split accuracy {self.accuracy:.3f} (seed {self.seed}, "
-                f"{len(self.classes)} classes)")
+        """One line: the folder, the probe, the VLA and layer, what the layer was chosen on and
+        the accuracy on what (``layer_choice["summary"]``; what ``probe router`` prints)."""
+        summary = self.details.get("layer_choice", {}).get("summary") or (
+            f"accuracy {self.accuracy:.3f} on the test phrasings (seed {self.seed})")
+        return (f"{self.path}: {self.probe} router of {self.model} at layer {self.layer}, "
+                f"{len(self.classes)} classes: {summary}")
 
     def tensors(self) -> dict[str, np.ndarray]:
         """What ``weights.safetensors`` holds."""
@@ -303,44 +308,6 @@ def load_router(folder: str | os.PathLike[str]) -> Router:
 # --- Fitting ------------------------------------------------------------------------------
 
 
-def select_layer(sweep: str | os.PathLike[str], store: Store, probe: str) -> dict[str, Any]:
-    """The layer of highest mean full-condition accuracy of ``probe`` for the store's model in a
-    sweep folder (or the ``sweep/`` of a ``probe run`` folder), ties to the lower layer; returns
-    the choice with why (``layer``, ``rule``, ``sweep``, ``seeds``, ``accuracy_by_layer``)."""
-    folder = Path(sweep)
-    if folder_kind(folder) != PROBE_SWEEP and (folder / "sweep").is_dir():
-        folder = folder / "sweep"
-    result = load_sweep(folder)
-    run = result.runs[0]
-    swept = [s for s in run["stores"] if s.get("model") == store.model]
-    for key in ("prompt_set_hash", "image_set_hash"):
-        if swept and swept[0].get(key) != store.manifest.get(key):
-            raise ValueError(f"sweep {folder} swept a store of {store.model!r} with another "
-                             f"{key} than {store.path}; pass the sweep of this store")
-    summary = result.summary
-    rows = summary[(summary["model"] == store.model) & (summary["condition"] == "full")
-                   & (summary["probe"] == probe) & (summary["metric"] == "accuracy")]
-    if rows.empty:
-        have = sorted({f"{m}/{p}" for m, p in zip(summary["model"], summary["probe"],
-                                                   strict=True)})
-        raise ValueError(f"sweep {folder} has no full-condition {probe} accuracy of model "
-                         f"{store.model!r} (it has {', '.join(have)}); sweep this store with "
-                         f"--probes {probe}")
-    by_layer = rows.set_index("layer")["mean"].sort_index()
-    layer = int(by_layer.idxmax())  # the first maximum: ties go to the lower layer
-    seeds = [int(s) for s in run["config"]["seeds"]]
-    return {
-        "layer": layer,
-        "rule": f"the layer of highest mean full-condition accuracy of the {probe} probe for "
-                f"{store.model} over the sweep's seeds (ties to the lower layer)",
-        "sweep": str(folder.resolve()),
-        "split": run["config"].get("split"),
-        "seeds": seeds,
-        "accuracy": float(by_layer[layer]),
-        "accuracy_by_layer": {int(k): float(v) for k, v in by_layer.items()},
-    }
-
-
 def _store_entries(store: Store) -> dict[str, Any]:
     missing = [k for k in STORE_KEYS if k not in store.manifest]
     if missing:
@@ -365,14 +332,14 @@ class _RouterFit:
     config: RouterConfig
     store: Store
     entries: dict[str, Any]
-    layer: int
+    layer: int | None  # None until chosen (``best``)
     num_states: int
-    choice: dict[str, Any] | None
     classes: np.ndarray  # the affordance ids, sorted; label k means classes[k]
     ids: np.ndarray  # [N] affordance ids
     y: np.ndarray  # [N] labels 0..K-1
     train: np.ndarray  # [1, N] bool
     test: np.ndarray  # [1, N] bool
+    choice: dict[str, Any] = field(default_factory=dict)
 
 
 def fit_router(
@@ -380,46 +347,64 @@ def fit_router(
     out: str | os.PathLike[str],
     config: RouterConfig | None = None,
 ) -> Router:
-    """Fit a router on ``store`` (its ``full`` states at ``config.layer``) and write it to
-    ``out`` (new, empty, or a ``probe router`` folder); returns the fitted router.
+    """Fit a router on ``store`` (its ``full`` states at ``config.layer``, or at the layer
+    :func:`~probing.layer_choice.choose_layer` picks on validation phrasings for ``best``) and
+    write it to ``out`` (new, empty, or a ``probe router`` folder); returns the fitted router.
 
     The store's files are verified (sizes and SHA-256) before anything is fitted.
     """
     config = (config or RouterConfig()).validate()
     fit = _plan_fit(store if isinstance(store, Store) else open_store(store), config)
-    store, layer = fit.store, fit.layer
     with output_folder(out, PROBE_ROUTER) as folder:
-        mark_folder(folder, PROBE_ROUTER, asdict(config), store=str(store.path), layer=layer)
-        X = _layer_states(fit)
-        router = _fit_probe(fit, X)
+        mark_folder(folder, PROBE_ROUTER, asdict(config), store=str(fit.store.path),
+                    layer=config.layer)
+        fit.store.verify(["full"])
+        with torch_threads(default_threads(resolve_device(config.device),
+                                           int(fit.entries["hidden_size"]), few_cores=True)):
+            if fit.layer is None:
+                _choose(fit)
+            X = _layer_states(fit)
+            router = _fit_probe(fit, X)
         _score(router, fit, X)
         _write(router, folder)
         return router
 
 
 def _plan_fit(store: Store, config: RouterConfig) -> _RouterFit:
-    """The layer (given, or the sweep's best), the labels and the split, before any folder."""
+    """The given layer checked against the store, the labels and the split, before any folder."""
     entries = _store_entries(store)
-    num_states = int(memmap_states(store.states_file("full")).shape[1])
-    choice = None
+    shape = memmap_states(store.states_file("full")).shape
+    num_states = int(shape[1])
+    entries["hidden_size"] = int(shape[2])
     layer = config.fixed_layer
-    if layer is None:
-        choice = select_layer(config.sweep, store, config.probe)
-        layer = choice["layer"]
-    if not 0 <= layer < num_states:
+    if layer is not None and not 0 <= layer < num_states:
         raise ValueError(f"layer {layer} is out of range: store {store.path} has hidden states "
                          f"0..{num_states - 1} (0 = embeddings)")
     ids = store.index["affordance_id"].to_numpy()
     classes = np.unique(ids)
     y = np.searchsorted(classes, ids)
     train, test = make_splits(store.index, [config.seed], "phrase", classes)
-    return _RouterFit(config, store, entries, layer, num_states, choice, classes, ids, y, train,
-                      test)
+    if layer is None:  # fail on a bad validation split before the folder opens
+        validation_masks(store.index, train[0], config.validation_phrasings,
+                         config.validation_seeds)
+    return _RouterFit(config, store, entries, layer, num_states, classes, ids, y, train, test)
+
+
+def _choose(fit: _RouterFit) -> None:
+    """``best``: the layer of highest validation accuracy, on the training phrasings alone."""
+    states_file = fit.store.states_file("full")
+    states = memmap_states(states_file, mode="c")
+    if not np.isfinite(states).all():
+        raise ValueError(f"{states_file} has NaN or infinite states; re-extract this store")
+    device = resolve_device(fit.config.device)
+    X = torch.from_numpy(states).permute(1, 0, 2).to(device)  # [L + 1, N, d]
+    fit.choice = choose_layer(X, fit.y, fit.train[0], fit.store.index, fit.config,
+                              list(range(fit.num_states)))
+    fit.layer = fit.choice["layer"]
 
 
 def _layer_states(fit: _RouterFit) -> np.ndarray:
-    """The ``full`` states ``[N, d]`` at the router's layer, the store's files verified first."""
-    fit.store.verify(["full"])
+    """The ``full`` states ``[N, d]`` at the router's layer (the store verified before)."""
     states_file = fit.store.states_file("full")
     X = np.array(memmap_states(states_file)[:, fit.layer], dtype=np.float32)
     if not np.isfinite(X).all():
@@ -432,19 +417,18 @@ def _fit_probe(fit: _RouterFit, X: np.ndarray) -> Router:
     """The probe fitted on the seed's training rows, as a router (not yet scored)."""
     config = fit.config
     device = resolve_device(config.device)
-    with torch_threads(default_threads(device, X.shape[1], few_cores=True)):
-        Xt = torch.from_numpy(X)[None].to(device)
-        yt, tt = torch.from_numpy(fit.y).to(device), torch.from_numpy(fit.train).to(device)
-        n_classes = len(fit.classes)
-        if config.probe == "linear":
-            settings = asdict(config.linear)
-            stack = fit_linear_stack(Xt, yt, tt, n_classes, config.linear)
-            weights = {"coef": stack.coef, "intercept": stack.intercept}
-        else:
-            settings = asdict(config.mlp)
-            stack = fit_mlp_stack(Xt, yt, tt, n_classes, config.mlp, seeds=[config.seed],
-                                  layer_ids=[fit.layer])
-            weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
+    Xt = torch.from_numpy(X)[None].to(device)
+    yt, tt = torch.from_numpy(fit.y).to(device), torch.from_numpy(fit.train).to(device)
+    n_classes = len(fit.classes)
+    if config.probe == "linear":
+        settings = asdict(config.linear)
+        stack = fit_linear_stack(Xt, yt, tt, n_classes, config.linear)
+        weights = {"coef": stack.coef, "intercept": stack.intercept}
+    else:
+        settings = asdict(config.mlp)
+        stack = fit_mlp_stack(Xt, yt, tt, n_classes, config.mlp, seeds=[config.seed],
+                              layer_ids=[fit.layer])
+        weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
     entries = fit.entries
     return Router(
         classes=tuple(ID_TO_AFFORDANCE[int(c)] for c in fit.classes),
@@ -466,17 +450,17 @@ def _fit_probe(fit: _RouterFit, X: np.ndarray) -> Router:
 
 
 def _score(router: Router, fit: _RouterFit, X: np.ndarray) -> None:
-    """The router's accuracy on the held-out phrasings, and what else ``router.json`` records."""
-    config, store, choice, test = fit.config, fit.store, fit.choice, fit.test
+    """The router's accuracy on the held-out test phrasings, and what else ``router.json``
+    records (``layer_choice["summary"]``: what was chosen on what)."""
+    config, store, test = fit.config, fit.store, fit.test
     router.accuracy = float(np.mean(router.predict(X[test[0]]) == fit.ids[test[0]]))
+    choice = fit.choice or {"layer": fit.layer, "rule": "given (--layer)"}
+    choice["summary"] = choice_summary(choice, router.accuracy, config.seed)
     router.details = {
         "condition": "full",
         "split": {"kind": "phrase", "seed": config.seed, "n_train": int(fit.train[0].sum()),
                   "n_test": int(test[0].sum())},
         "store": {"path": str(store.path.resolve()), "num_layers": fit.num_states,
                   **{k: store.manifest.get(k) for k in ("prompt_set_hash", "image_set_hash")}},
-        "layer_choice": choice or {"layer": fit.layer, "rule": "given (--layer)"},
+        "layer_choice": choice,
     }
-    if choice and config.seed in choice["seeds"]:
-        choice["note"] = (f"the layer was chosen on the sweep's test accuracy, whose seeds "
-                          f"include {config.seed}: this accuracy was seen in the choice")

@@ -1,5 +1,6 @@
 """Statistics of a sweep: seed aggregates, paired bootstrap intervals and permutation p-values for
-Delta (Eq. 5), chance levels, and the control task of Hewitt & Liang (2019).
+Delta (Eq. 5), chance levels, the image_only ceiling a split allows, and the control task of
+Hewitt & Liang (2019).
 
 Delta at a layer compares two conditions scored on the *same* test items (one split per seed), so
 both tests are paired over items:
@@ -53,6 +54,30 @@ def majority_chance(y_train: np.ndarray, y_test: np.ndarray) -> float:
     """Test accuracy of always predicting the most frequent training label (lowest on ties)."""
     labels, counts = np.unique(y_train, return_counts=True)
     return float(np.mean(y_test == labels[np.argmax(counts)]))
+
+
+CEILING_RULE = (
+    "the image alone cannot tell apart one object's affordances, so at best each image gets "
+    "its most frequent affordance among its test rows"
+)
+
+
+def image_only_ceiling(index: pd.DataFrame, test: np.ndarray) -> float:
+    """The best test accuracy an image_only probe can reach under a split (``test``: the
+    ``[N]`` test mask over the rows of the sample ``index``).
+
+    An image_only input is the image alone, so every test row of one image gets the same
+    prediction: at best that image's most frequent test affordance. Under the phrase split the
+    images of a category carry the same test rows, so this is, per category, the majority
+    affordance's test rows; on the paper's set every pair has 12 test rows (3 phrasings x 4
+    images), so the 17 categories give exactly 17 x 12 / 408 = 0.5.
+    """
+    test = np.asarray(test, dtype=bool)
+    if not test.any():
+        raise ValueError("the split has no test rows")
+    rows = index.loc[test, ["image_path", "affordance_id"]]
+    counts = rows.groupby(["image_path", "affordance_id"]).size()
+    return float(counts.groupby(level=0).max().sum() / len(rows))
 
 
 def paired_bootstrap_ci(

@@ -44,7 +44,7 @@ from probing.samples import (
     mismatch_map,
 )
 from probing.store import MANIFEST_FILE, memmap_states, read_metadata, write_states
-from probing.transforms import ImageTransform
+from probing.transforms import ImageTransform, canonical_record
 from prompts import prompt_set_hash
 
 LAYER_CONVENTION = (
@@ -201,6 +201,8 @@ def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
             continue
         record = _read_record(file)
         record = record.get("manifest", record)
+        # a store recording a renamed preset (psi0-post) holds the states of its current name
+        record = {**record, "image_transform": canonical_record(record.get("image_transform"))}
         diffs = _differences(record, manifest, COMPATIBILITY_KEYS)
         if diffs:
             what = "a store" if file == manifest_file else "a partial run"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -13,7 +13,9 @@ import torch
 from PIL import Image
 
 from affprobe.config import (
+    Interval,
     add_config_arguments,
+    check_numbers,
     config_fields,
     config_from_arguments,
     nested,
@@ -156,3 +158,30 @@ def test_one_process_context_is_a_no_op() -> None:
     assert ctx.all_ok(False) is False
     ctx.barrier()
     ctx.close()
+
+
+def test_check_numbers_refuses_non_finite_and_out_of_range_values_by_flag():
+    @dataclass
+    class Inner:
+        intrinsics: tuple[float, ...] = option((525.0, 525.0), help="fx, fy",
+                                               interval="(0, inf)")
+
+    @dataclass
+    class Outer:
+        tau: float = option(0.5, help="threshold", interval="(0, 1)")
+        epochs: int = option(3, help="epochs", interval="[1, 1000]")
+        inner: Inner = field(default_factory=Inner)
+
+    check_numbers(Outer())  # the defaults are in range
+    check_numbers(Outer(tau=0.999, epochs=1000))  # closed end included
+    for bad, match in [(Outer(tau=1.0), r"--tau: expected a number in \(0, 1\), got 1.0"),
+                       (Outer(tau=0.0), "--tau"), (Outer(tau=float("inf")), "finite"),
+                       (Outer(epochs=0), r"--epochs: expected a number in \[1, 1000\]"),
+                       (Outer(inner=Inner((525.0, -1.0))), "--intrinsics.*got -1.0"),
+                       (Outer(inner=Inner((float("nan"), 1.0))), "--intrinsics.*finite")]:
+        with pytest.raises(ValueError, match=match):
+            check_numbers(bad)
+    assert 1e-300 in Interval.parse("(0, inf)") and 0.0 not in Interval.parse("(0, inf)")
+    for text in ("0, 1", "(1, 0)", "(a, 1)", "[0; 1]"):
+        with pytest.raises(ValueError, match="interval"):
+            Interval.parse(text)

@@ -17,6 +17,7 @@ from probing.config import (
     LinearSettings,
     MLPSettings,
     ReportConfig,
+    RouterConfig,
     RunConfig,
     SweepConfig,
 )
@@ -93,6 +94,9 @@ def test_the_bf16_warmup_flag_is_three_way():
         (ExtractConfig(out="o", image_transform="0x320"), "height and width must be at least 1"),
         (RunConfig(out="o", extract=ExtractConfig(pool="max")), "unknown pool"),
         (RunConfig(out="o", sweep=SweepConfig(probes=("mlp",))), "report's probe 'linear'"),
+        (ExtractConfig(out="o", image_transform="psi0-post"), "now 'psi0-class-default'"),
+        (RouterConfig(validation_phrasings=0), "validation_phrasings must be >= 1"),
+        (RouterConfig(validation_seeds=()), "validation seeds must be distinct"),
     ],
 )
 def test_configs_are_validated_completely(config, match):

@@ -272,3 +272,61 @@ def test_cli_sweep_and_report(sweeps, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "layer 7 is out of range" in err[0]
     np.testing.assert_array_equal(pd.read_csv(out / "results.csv"), results)  # untouched
+
+
+PSI0_HE = {"name": "psi0-he",
+           "ops": ["v2.Resize(size=(240, 320), interpolation=InterpolationMode.NEAREST)"]}
+
+
+@pytest.mark.slow
+def test_stores_extracted_differently_are_refused_unless_allowed_then_noted_everywhere(
+        sweeps, tmp_path, planted, fast_mlp, capsys):
+    """Two sweeps, each of one model, combine in a report only if their stores were extracted
+    alike; with --allow-mixed every table and figure carries the difference."""
+    root, _, _ = sweeps
+    psi0 = planted.store(tmp_path / "psi0", model="P", image_transform=PSI0_HE, pooling="last")
+    config = SweepConfig(probes=("linear", "mlp"), seeds=(41, 42), mlp=fast_mlp, bootstrap=50,
+                         permutations=50)
+    sweep([psi0], tmp_path / "sweep_p", config, progress=False)
+    sources = [root / "sweep_a", tmp_path / "sweep_p"]  # A: no transform recorded, i.e. native
+    with pytest.raises(ValueError) as error:
+        report(sources, tmp_path / "refused")
+    message = str(error.value)
+    assert "\n" not in message and "--allow-mixed" in message
+    assert not (tmp_path / "refused").exists()
+    line = (f"image_transform: native (no ops) in {root / 'store_a'} (A); psi0-he "
+            f"({PSI0_HE['ops'][0]}) in {psi0.path} (P)")
+    assert line in message and "(and 1 more: pooling)" in message
+    assert main(["report", "--results", str(sources[0]), "--results", str(sources[1]),
+                 "--out", str(tmp_path / "cli")]) == 2
+    assert "image_transform: native" in capsys.readouterr().err
+
+    out = tmp_path / "mixed"
+    report(sources, out, ReportConfig(allow_mixed=True))
+    tables = out / "tables"
+    for name in ("table6", "best_layers", "linear_vs_mlp"):
+        assert line in (tables / f"{name}.md").read_text(), name
+        caption = next(x for x in (tables / f"{name}.tex").read_text().splitlines()
+                       if x.startswith(r"\caption{"))
+        assert "Mixed extraction" in caption and "psi0-he" in caption, name
+    text = (out / "REPORT.md").read_text()
+    assert text.count(line) >= 5  # under the figures (twice) and the three tables
+    for png in ("accuracy_by_layer.png", "delta_by_layer.png", "accuracy_by_layer_mlp.png"):
+        with Image.open(out / png) as mixed, Image.open(root / "out" / png) as plain:
+            assert mixed.size[1] > plain.size[1], png  # the footnote under the axes
+    fig = plot_accuracy_by_layer(load_sweep(sources).summary, note="a footnote")
+    assert [t.get_text() for t in fig.texts] == ["a footnote"]
+    assert json.loads((out / "run.json").read_text())["config"]["allow_mixed"] is True
+
+
+@pytest.mark.slow
+def test_table6_states_the_image_only_ceiling_of_the_split(sweeps):
+    """Under the phrase split the image alone cannot tell apart one object's affordances: the
+    planted set (17 categories, 2 images) allows at most 17 x 6 / 204 = 50% image_only."""
+    root, _, _ = sweeps
+    md = (root / "out" / "tables" / "table6.md").read_text()
+    ceiling = next(x for x in md.splitlines() if x.startswith("Ceiling:"))
+    assert ceiling.startswith("Ceiling: image_only can reach at most 50.0% under this phrase "
+                              "split (seeds 41, 42)")
+    assert ceiling in (root / "out" / "REPORT.md").read_text()
+    assert r"at most 50.0\%" in (root / "out" / "tables" / "table6.tex").read_text()

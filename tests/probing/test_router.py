@@ -1,6 +1,7 @@
 """The router: fitted on planted stores, saved and loaded it reproduces the fit exactly and its
 recorded accuracy is scikit-learn's on the same split; ``best`` picks the planted layer (ties to
-the lower); a VLA other than the store's is refused by name; a router set by hand routes as set.
+the lower) on validation phrasings carved from the training phrasings, blind to the test rows; a
+VLA other than the store's is refused by name; a router set by hand routes as set.
 The early exit: a query's state equals a plain Hugging Face forward's ``hidden_states[layer]``
 (and the store's row for a store sample), and the layers after the router's never run."""
 
@@ -30,9 +31,9 @@ from probing.router import (
     load_router,
     query_states,
     save_router,
-    select_layer,
 )
 from probing.samples import render_prompt
+from probing.store import save_store
 from prompts.splits import split_samples
 
 TOLERANCE = 1e-5  # relative: max |ours - reference| / max |reference| per query
@@ -129,32 +130,63 @@ def test_an_mlp_router_reloads_to_the_same_probabilities(tmp_path, planted_a, fa
 
 
 @pytest.mark.slow
-def test_best_picks_the_planted_layer_with_ties_to_the_lower(tmp_path, planted_a, sweep_a):
-    choice = select_layer(sweep_a, planted_a, "linear")
-    by_layer = choice["accuracy_by_layer"]
-    assert by_layer[2] == by_layer[3] == 1.0 > max(by_layer[0], by_layer[1], by_layer[4])
-    assert choice["layer"] == 2 and choice["sweep"].endswith("sweep")
-    router = fit_router(planted_a, tmp_path / "best",
-                        RouterConfig(layer="best", sweep=str(sweep_a / "sweep")))
+def test_best_picks_the_planted_layer_with_ties_to_the_lower(tmp_path, planted_a):
+    router = fit_router(planted_a, tmp_path / "best", RouterConfig(layer="best"))
     assert router.layer == 2
     recorded = json.loads((tmp_path / "best" / "router.json").read_text())["layer_choice"]
+    by_layer = {int(k): v for k, v in recorded["validation_accuracy_by_layer"].items()}
+    assert by_layer[2] == by_layer[3] == 1.0 > max(by_layer[0], by_layer[1], by_layer[4])
     assert recorded["layer"] == 2 and "ties to the lower layer" in recorded["rule"]
-    assert recorded["seeds"] == [41, 42] and "42" in recorded["note"]
-    with pytest.raises(ValueError, match=r"no full-condition mlp accuracy of model 'A'"):
-        select_layer(sweep_a, planted_a, "mlp")
+    validation = recorded["validation"]
+    assert validation["seeds"] == [1, 2, 3] and validation["phrasings_per_pair"] == 2
+    assert validation["training_phrasings_per_pair"] == 7
+    assert validation["n_validation"] == [34 * 2 * 2] * 3  # 2 phrasings x 2 images per pair
+    assert recorded["summary"] == (
+        "layer 2 chosen on validation phrasings (2 of each pair's 7 training phrasings, seeds "
+        f"1, 2, 3); accuracy {router.accuracy:.3f} on the test phrasings (seed 42), unseen by "
+        "the choice")
+    given = fit_router(planted_a, tmp_path / "given", RouterConfig(layer="3"))
+    assert given.details["layer_choice"]["summary"] == (
+        f"layer 3 given (--layer); accuracy {given.accuracy:.3f} on the test phrasings (seed 42)")
+
+
+@pytest.mark.slow
+def test_the_layer_is_chosen_without_the_test_phrasings(tmp_path, planted):
+    """Scramble every layer of the seed's test rows: the choice and its validation accuracies
+    stay exactly the same, only the router's test accuracy falls. (Chosen on the test
+    phrasings, as a sweep's accuracies are, layer 2 would lose to layer 3 here.)"""
+    ids = planted.IDENTITY
+    clean = planted.store(tmp_path / "clean", full={2: ids, 3: ids}, **FINGERPRINTS)
+    states = {c: clean.states(c) for c in clean.conditions}
+    _, test = split_samples(clean.index, 42, "phrase")
+    rng = np.random.default_rng(0)
+    states["full"][test, 2] = rng.normal(size=states["full"][test, 2].shape)  # layer 2 only
+    manifest = {k: v for k, v in clean.manifest.items() if k not in ("files", "conditions")}
+    scrambled = save_store(tmp_path / "scrambled", manifest, clean.index, states)
+    a = fit_router(clean, tmp_path / "a", RouterConfig(layer="best"))
+    b = fit_router(scrambled, tmp_path / "b", RouterConfig(layer="best"))
+    choice_a, choice_b = (r.details["layer_choice"] for r in (a, b))
+    assert a.layer == b.layer == 2
+    assert choice_a["validation_accuracy_by_layer"] == choice_b["validation_accuracy_by_layer"]
+    assert a.accuracy == 1.0 > 0.5 > b.accuracy
 
 
 @pytest.mark.slow
 def test_probe_router_command_and_its_one_line_errors(tmp_path, planted_a, sweep_a, capsys):
     leaves = add_config_arguments(argparse.ArgumentParser(), RouterConfig).leaves
     assert {leaf.path for leaf in leaves} == set(config_fields(RouterConfig))
-    assert main(["router", "--store", str(planted_a.path), "--layer", "best", "--sweep",
-                 str(sweep_a), "--out", str(tmp_path / "r"), "--linear-c", "0.5"]) == 0
-    assert "at layer 2" in capsys.readouterr().out
+    assert main(["router", "--store", str(planted_a.path), "--layer", "best",
+                 "--out", str(tmp_path / "r"), "--linear-c", "0.5"]) == 0
+    printed = capsys.readouterr().out
+    assert "at layer 2" in printed and "chosen on validation phrasings" in printed
     assert load_router(tmp_path / "r").settings["C"] == 0.5
 
     for flags, message in (
-        (["--layer", "best"], "layer best reads a sweep: pass --sweep DIR"),
+        (["--layer", "best", "--sweep", str(sweep_a)], "--sweep is no longer read: --layer "
+         "best chooses the layer on validation phrasings"),
+        (["--layer", "best", "--validation-phrasings", "7"],
+         r"pair \('.*', '.*'\) has 7 training phrasing\(s\); holding out 7"),
+        (["--layer", "best", "--validation-seeds", "1,1"], "validation seeds must be distinct"),
         (["--layer", "5"], "layer 5 is out of range: store .* has hidden states 0..4"),
     ):
         out = tmp_path / "bad"

@@ -1,5 +1,6 @@
 """The sweep on synthetic stores with planted signal; statistics against scipy; bad input."""
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -8,11 +9,13 @@ import pytest
 from scipy import stats as sps
 from sklearn.metrics import f1_score
 
+from probing.cli import main
 from probing.config import SweepConfig, parse_layers
 from probing.layer_sweep import _load_layers, sweep
 from probing.results import load_sweep
 from probing.stats import (
     control_labels,
+    image_only_ceiling,
     macro_f1,
     paired_bootstrap_ci,
     paired_permutation_pvalue,
@@ -304,3 +307,87 @@ def test_macro_f1_is_sklearns():
         y = rng.integers(0, 7, 60)
         p = np.where(rng.random(60) < 0.5, y, rng.integers(0, 6, 60))
         assert macro_f1(y, p) == pytest.approx(f1_score(y, p, average="macro", zero_division=0))
+
+
+PSI0_HE = {"name": "psi0-he",
+           "ops": ["v2.Resize(size=(240, 320), interpolation=InterpolationMode.NEAREST)"]}
+NATIVE = {"name": "native", "ops": []}
+EXTRACTION = dict(pooling="last", dtype="float32", model_dtype="float32",
+                  prompt_format="chat-template", layer_convention="hidden_states: 0 = embeddings",
+                  instruction_transform="lower-cased")
+
+
+def test_stores_extracted_differently_are_refused_by_field_unless_allowed(tmp_path, planted,
+                                                                          capsys):
+    """The registry defaults (psi0: psi0-he, qwen3-vl-2b: native) give stores of the same
+    prompts and images whose states differ for another reason than the model: refused in one
+    line naming the stores, the field and the values; with --allow-mixed the difference is
+    recorded in run.json. ``240x320`` is ``psi0-he`` (the same ops)."""
+    config = SweepConfig(seeds=(41,), layers="1", bootstrap=0, permutations=0)
+    psi0 = planted.store(tmp_path / "psi0", model="psi0", image_transform=PSI0_HE, **EXTRACTION)
+    qwen = planted.store(tmp_path / "qwen", model="qwen", image_transform=NATIVE, **EXTRACTION)
+    with pytest.raises(ValueError) as error:
+        sweep([psi0, qwen], None, config, progress=False)
+    message = str(error.value)
+    assert "\n" not in message and "--allow-mixed" in message
+    assert (f"image_transform: psi0-he ({PSI0_HE['ops'][0]}) in {psi0.path} (psi0); native "
+            f"(no ops) in {qwen.path} (qwen)") in message
+    for field, value in (("pooling", "mean"), ("dtype", "float16"), ("model_dtype", "bfloat16"),
+                         ("prompt_format", "plain"), ("layer_convention", "another"),
+                         ("instruction_transform", "as written"),
+                         ("templates", {"full": "<image>{instruction}"})):
+        other = planted.store(tmp_path / field, model=field,
+                              **{**EXTRACTION, "image_transform": PSI0_HE, field: value})
+        with pytest.raises(ValueError, match=rf"extracted differently.*: {field}(\[full\])?: "):
+            sweep([psi0, other], None, config, progress=False)
+    same = planted.store(tmp_path / "same", model="same", **EXTRACTION,
+                         image_transform={**PSI0_HE, "name": "240x320"})
+    assert sweep([psi0, same], None, config, progress=False).runs[0]["mixed_extraction"] == []
+
+    mixed = sweep([psi0, qwen], None, dataclasses.replace(config, allow_mixed=True),
+                  progress=False)
+    assert mixed.runs[0]["mixed_extraction"] == [message.split("changes their states: ")[1]
+                                                 .split("; extract them")[0]]
+    assert mixed.runs[0]["stores"][1]["extraction"]["image_transform"] == NATIVE
+    argv = ["sweep", "--store", str(psi0.path), "--store", str(qwen.path), "--seeds", "41",
+            "--layers", "1", "--bootstrap", "0", "--permutations", "0"]
+    assert main([*argv, "--out", str(tmp_path / "refused")]) == 2
+    assert "image_transform: psi0-he" in capsys.readouterr().err
+    assert main([*argv, "--out", str(tmp_path / "allowed"), "--allow-mixed"]) == 0
+
+
+def test_a_text_only_store_is_not_compared(tmp_path, planted):
+    """The text-only baseline (instruction_only alone) has its own pooling by design."""
+    vla = planted.store(tmp_path / "vla", model="vla", image_transform=PSI0_HE, **EXTRACTION)
+    index = planted.index()
+    states = {"instruction_only": planted.states(index, {1: planted.IDENTITY}, 9)}
+    manifest = dict(model="encoder", prompt_set_hash="p1", image_set_hash="i1", num_layers=5,
+                    pooling="mean", prompt_format="plain", layer_convention="encoder")
+    text = save_store(tmp_path / "encoder", manifest, index, states)
+    config = SweepConfig(seeds=(41,), layers="1", bootstrap=0, permutations=0)
+    assert sweep([vla, text], None, config, progress=False).runs[0]["mixed_extraction"] == []
+
+
+def test_the_image_only_ceiling_is_the_per_image_majority_of_the_test_rows(planted):
+    """Under the phrase split an image_only probe sees one state per image, so it can at best
+    answer each image's most frequent test affordance: exactly 17 x 12 / 408 = 50% on the
+    paper's set (340 instructions x 4 images), whatever the seed; a hand count on a small set."""
+    paper = planted.index(n_images=4)
+    for seed in (0, 41, 42, 43):
+        train, test = split_samples(paper, seed, "phrase")
+        assert int(test.sum()) == 408
+        assert image_only_ceiling(paper, test) == 0.5
+    rows = [("mug_0", 1, True), ("mug_0", 1, True), ("mug_0", 1, True), ("mug_0", 4, True),
+            ("mug_0", 4, False), ("mug_1", 1, True), ("mug_1", 4, True), ("mug_1", 4, True),
+            ("knife_0", 2, True), ("knife_0", 2, True), ("knife_0", 1, False)]
+    made_up = pd.DataFrame(rows, columns=["image_path", "affordance_id", "test"])
+    # mug_0: 3 grasp of 4 test rows; mug_1: 2 contain of 3; knife_0: 2 cut of 2 -> 7 of 9
+    assert image_only_ceiling(made_up, made_up["test"].to_numpy()) == pytest.approx(7 / 9)
+    with pytest.raises(ValueError, match="no test rows"):
+        image_only_ceiling(made_up, np.zeros(len(made_up), dtype=bool))
+
+
+def test_the_sweep_records_the_image_only_ceiling_of_its_split(swept):
+    result, _ = swept
+    record = result.runs[0]["image_only_ceiling"]
+    assert record["by_seed"] == {"41": 0.5, "42": 0.5} and "most frequent" in record["rule"]

@@ -17,19 +17,32 @@ from probing.cli import main
 from probing.config import ExtractConfig, RunConfig
 from probing.extract import extract_store
 from probing.extract.inputs import Inputs
+from probing.extract.plan import check_existing
 from probing.models import REGISTRY, resolve_model
 from probing.pipeline import extract_configs
+from probing.router import Router
 from probing.samples import InputKey, render_prompt
-from probing.transforms import PRESETS, parse_image_transform, resolve_image_transform
+from probing.transforms import (
+    PRESET_SOURCES,
+    PRESETS,
+    parse_image_transform,
+    resolve_image_transform,
+)
 
 NEAREST = InterpolationMode.NEAREST
 #: Psi0's image ops, built the way its code builds them (src/psi/config/augmentation.py:
 #: ``ResizeImage`` = ``v2.Resize(size, interpolation=NEAREST)``, ``CenterCrop`` =
-#: ``v2.CenterCrop``), with the sizes of its training scripts and ``Psi0ModelTransform``.
+#: ``v2.CenterCrop``), with the sizes its released scripts pass (pretraining:
+#: ``Qwen3vlModelTransform``, resize only; post-training and fine-tuning: ``Psi0ModelTransform``,
+#: resize then centre crop) and ``Psi0ModelTransform``'s class default.
 PSI0_OPS = {
-    "psi0-egodex": lambda: [v2.Resize((270, 480), interpolation=NEAREST)],
-    "psi0-he": lambda: [v2.Resize((240, 320), interpolation=NEAREST)],
-    "psi0-post": lambda: [v2.Resize(224, interpolation=NEAREST), v2.CenterCrop(224)],
+    "psi0-egodex": lambda: [v2.Resize((270, 480), interpolation=NEAREST)],  # pretrain-egodex
+    "psi0-he": lambda: [v2.Resize((240, 320), interpolation=NEAREST)],  # pretrain-he
+    "psi0-posttrain-he": lambda: [v2.Resize((240, 320), interpolation=NEAREST),  # posttrain-he,
+                                  v2.CenterCrop((240, 320))],  # finetune-real
+    "psi0-finetune-simple": lambda: [v2.Resize((180, 320), interpolation=NEAREST),
+                                     v2.CenterCrop((180, 320))],  # finetune-simple
+    "psi0-class-default": lambda: [v2.Resize(224, interpolation=NEAREST), v2.CenterCrop(224)],
     "90x160": lambda: [v2.Resize((90, 160), interpolation=NEAREST)],
     "native": lambda: [],
 }
@@ -59,8 +72,10 @@ def test_the_processor_receives_psi0s_pixels_for_every_preset(tiny_loaded, tiny_
         if name != "native":  # the transform changes what the model sees
             same_shape = prepared.pixel_values.shape == native.shape
             assert not same_shape or not torch.equal(prepared.pixel_values, native), name
-    assert sizes == {"psi0-egodex": (480, 270), "psi0-he": (320, 240), "psi0-post": (224, 224),
-                     "90x160": (160, 90), "native": (640, 480)}
+    assert sizes == {"psi0-egodex": (480, 270), "psi0-he": (320, 240),
+                     "psi0-posttrain-he": (320, 240), "psi0-finetune-simple": (320, 180),
+                     "psi0-class-default": (224, 224), "90x160": (160, 90),
+                     "native": (640, 480)}
 
 
 def test_each_registry_model_has_its_default_and_bad_names_are_refused():
@@ -70,11 +85,13 @@ def test_each_registry_model_has_its_default_and_bad_names_are_refused():
     assert defaults["psi0-he-only"] == "psi0-he"
     assert defaults["qwen3-vl-2b"] == defaults["tiny"] == defaults["tiny-control"] == "native"
     assert resolve_image_transform(None).name == "native"  # a folder outside the registry
-    assert resolve_image_transform("psi0-post", REGISTRY["psi0"]).name == "psi0-post"
+    assert resolve_image_transform("psi0-class-default", REGISTRY["psi0"]).name == \
+        "psi0-class-default"
     assert parse_image_transform(" 240 x 320 ") == parse_image_transform("240x320")
     assert parse_image_transform("240x320").describe() == PRESETS["psi0-he"].describe()
     with pytest.raises(ValueError, match=r"unknown image transform 'psi0'; expected native, "
-                       r"psi0-egodex, psi0-he, psi0-post, or HxW"):
+                       r"psi0-egodex, psi0-he, psi0-posttrain-he, psi0-finetune-simple, "
+                       r"psi0-class-default, or HxW"):
         parse_image_transform("psi0")
     with pytest.raises(ValueError, match="'0x320': height and width must be at least 1"):
         parse_image_transform("0x320")
@@ -92,8 +109,39 @@ def test_probe_run_gives_the_control_the_models_image_transform(tiny_env, tmp_pa
     swapped = dataclasses.replace(config, model=str(tiny_env), checkpoint=None, control="psi0",
                                   control_checkpoint=str(tiny_env))
     assert transforms(swapped) == ["native", "native"]  # the model's default, not the control's
-    explicit = dataclasses.replace(config, extract=ExtractConfig(image_transform="psi0-post"))
-    assert transforms(explicit) == ["psi0-post", "psi0-post"]
+    explicit = dataclasses.replace(
+        config, extract=ExtractConfig(image_transform="psi0-finetune-simple"))
+    assert transforms(explicit) == ["psi0-finetune-simple", "psi0-finetune-simple"]
+
+
+def test_each_psi0_preset_cites_its_script_and_the_old_name_is_refused_by_its_new_ones(
+        tmp_path, planted):
+    """One preset per released script, named for it; ``psi0-post`` (the 224 class default,
+    which no released script uses) is refused naming the new names, and what recorded it (a
+    store, a partial run, a router) reads as ``psi0-class-default``."""
+    scripts = {name: source for name, (_, source) in PRESET_SOURCES.items()}
+    assert "pretrain-egodex-psi0-fast.sh" in scripts["psi0-egodex"]
+    assert "pretrain-he-psi0-fast.sh" in scripts["psi0-he"]
+    assert all(s in scripts["psi0-posttrain-he"]
+               for s in ("posttrain-he-psi0.sh", "finetune-real-psi0.sh"))
+    assert "finetune-simple-psi0.sh" in scripts["psi0-finetune-simple"]
+    assert "class default" in scripts["psi0-class-default"]
+    assert set(PRESETS) == set(PSI0_OPS) - {"90x160"}  # each preset's pixels are checked above
+    with pytest.raises(ValueError) as error:
+        ExtractConfig(model="psi0", out=str(tmp_path / "x"), image_transform="psi0-post").validate()
+    message = str(error.value)
+    assert "\n" not in message and "'psi0-class-default'" in message
+    assert all(n in message for n in ("psi0-posttrain-he", "psi0-finetune-simple"))
+
+    old = {"name": "psi0-post", "ops": PRESETS["psi0-class-default"].describe()}
+    store = planted.store(tmp_path / "old", image_transform=old, pooling="last")
+    manifest = {**store.manifest, "image_transform": PRESETS["psi0-class-default"].record()}
+    assert check_existing(store.path, manifest) == store.conditions  # resumable under the new name
+    router = Router(classes=("grasp", "cut"), class_ids=(1, 2), layer=0, pooling="last",
+                    image_transform="psi0-post", model="m", config_hash="c",
+                    weights_fingerprint="w", probe="linear", accuracy=1.0, seed=42,
+                    weights={"coef": np.eye(2), "intercept": np.zeros(2)})
+    assert router.image_transform == "psi0-class-default"
 
 
 def umd_folder(root, seed: int = 0):
