@@ -9,30 +9,19 @@ is the demo's answered query. See ``docs/act.md``.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from affprobe.lazy import lazy_exports
 
 #: Public name -> the module that defines it (imported on first use, so ``import act`` and
 #: ``affprobe --help`` stay light).
 _EXPORTS: dict[str, str] = {
     "ActConfig": "act.config", "ActEvalConfig": "act.config", "ModelsConfig": "act.config",
     "ActResult": "act.actor", "Actor": "act.actor", "Query": "act.actor",
-    "act": "act.answer", "act_queries": "act.answer", "load_actor": "act.answer",
-    "read_queries": "act.answer",
+    "act": "act.answer", "load_actor": "act.answer",
+    "act_queries": "act.queries", "read_queries": "act.queries",
     "DemoActConfig": "act.demo", "answer_demo_query": "act.demo",
     "run_act_eval": "act.evaluate", "summarise": "act.evaluate",
 }
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'act' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -11,7 +11,9 @@
    image, once (any image size: :func:`segmentation.predict.predict_maps`, ``auto`` fit);
 4. the maps collapse into the grasp packet of the routed class and of the next ``top_k - 1``
    classes (:func:`segmentation.grasp.grasp_packet`): the 2-D contact point, the 3-D point when
-   depth is given (with the given intrinsics, else Kinect v1 scaled to the image), the normal.
+   depth is given (with the given intrinsics, else Kinect v1 scaled to the image when it is
+   4:3; another aspect would make them anisotropic, so the point is left out and
+   ``point_note`` says why: :func:`default_camera`), the normal.
 
 A router fitted on another VLA (another config hash or weights fingerprint) is refused before
 anything runs. Example (the tiny models; ``act_router`` and ``act_segmenter`` are test fixtures)::
@@ -26,31 +28,36 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from PIL import Image
 
+from act.config import TAU_INTERVAL, check_intrinsics
+from act.overlay import ActOverlay, render_act_overlay
+from affprobe.config import Interval
 from affprobe.images import read_depth_file, read_rgb
 from affprobe.io import sha256_file, sha256_json, to_jsonable
 from affprobe.taxonomy import AFFORDANCES
 from probing.models import load_model
-from probing.router import load_router, query_states
+from probing.router import ROUTER_FILE, WEIGHTS_FILE, load_router, query_states
 from segmentation.checkpoint import load_run, read_run_config
 from segmentation.config import DEFAULT_TAU
 from segmentation.grasp import grasp_packet, intrinsics_tuple
 from segmentation.predict import (
     default_intrinsics,
     predict_maps,
-    render_overlay,
     resolve_fit,
     run_frame_size,
 )
 
 #: The stages ``timings`` reports, in order (seconds each; ``total`` is their sum).
 STAGES = ("vla", "router", "decoder", "packet")
+#: How far ``fx / fy`` of the Kinect v1 defaults scaled to an image may be from 1: beyond it the
+#: image is not 4:3 and, without ``--intrinsics``, its packets get no 3-D point.
+ISOTROPY_TOLERANCE = 0.01
 
 ImageLike = Any  # a path, a PIL image or an RGB uint8 array [H, W, 3]
 
@@ -84,6 +91,7 @@ class ActResult:
     window: tuple[int, int, int]  # x0, y0, side of the square the decoder saw
     timings: dict[str, float] = field(default_factory=dict)
     prediction: Any = None  # segmentation.predict.Prediction (full-frame maps; not in JSON)
+    point_note: str | None = None  # why the packets found with depth have no 3-D point
 
     @property
     def packet(self) -> Any:
@@ -100,7 +108,8 @@ class ActResult:
             "routed": self.routed,
             "routed_id": self.routed_id,
             "top_k": list(self.ranked),
-            "packets": [p.as_dict() for p in self.packets],
+            "packets": [{**p.as_dict(), "point_note": self._point_note(p)}
+                        for p in self.packets],
             "layer": self.layer,
             "intrinsics": list(self.intrinsics),
             "intrinsics_source": self.intrinsics_source,
@@ -108,6 +117,9 @@ class ActResult:
             "window": {"x0": x0, "y0": y0, "side": side},
             "timings": dict(self.timings),
         }
+
+    def _point_note(self, packet: Any) -> str | None:
+        return self.point_note if packet.found and packet.point is None else None
 
     def summary(self) -> str:
         """A few lines for the terminal: the routed class, its probability and its packet."""
@@ -123,6 +135,8 @@ class ActResult:
             normal = "" if packet.normal is None else \
                 " normal (" + ", ".join(f"{x:+.2f}" for x in packet.normal) + ")"
             lines.append(f"  {packet.task}: pixel {packet.pixel}{point}{normal}")
+            if self._point_note(packet):
+                lines.append(f"    no 3-D point: {self._point_note(packet)}")
         lines.append("  " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in self.timings.items()))
         return "\n".join(lines)
 
@@ -145,8 +159,19 @@ def _depth(depth: Any, shape: tuple[int, int], image: str | None) -> tuple[np.nd
     values = read_depth_file(depth) if name is not None else np.asarray(depth, np.float32)
     if values.shape != shape:
         raise ValueError(f"depth {name or 'array'} is {values.shape[1]}x{values.shape[0]} but "
-                         f"image {image or 'array'} is {shape[1]}x{shape[0]}")
+                         f"image {image or 'array'} is {shape[1]}x{shape[0]}; expected a depth "
+                         "map of the image's size")
     return values, name
+
+
+def router_record(folder: str | os.PathLike[str]) -> dict[str, Any]:
+    """What identifies a ``probe router`` folder by content: the SHA-256 of its ``router.json``
+    (which records the VLA it was fitted on) and of its weights."""
+
+    folder = Path(folder)
+    weights = folder / WEIGHTS_FILE
+    return {"folder": str(folder), "sha256": sha256_file(folder / ROUTER_FILE),
+            "weights_sha256": sha256_file(weights) if weights.is_file() else None}
 
 
 def segmenter_record(folder: str | os.PathLike[str], which: str = "best") -> dict[str, Any]:
@@ -189,8 +214,12 @@ class Actor:
         self.loaded, self.router, self.decoder, self.train_config = (loaded, router, decoder,
                                                                      train_config)
         self.tau = DEFAULT_TAU if tau is None else float(tau)
+        if self.tau not in Interval.parse(TAU_INTERVAL):
+            raise ValueError(f"tau: expected a number in {TAU_INTERVAL}, got {tau}")
         self.fit = fit
         self.batch_size = int(batch_size)
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: expected a whole number >= 1, got {batch_size}")
         self.frame_hw = run_frame_size(train_config)
         self.models = models if models is not None else self._models(None, None)
 
@@ -217,8 +246,8 @@ class Actor:
             "vla": {"name": self.loaded.name, "path": str(self.loaded.path),
                     "config_hash": self.loaded.config_hash,
                     "weights_fingerprint": self.loaded.weights_fingerprint},
-            "router": {"folder": None if router is None else str(router), "layer": r.layer,
-                       "probe": r.probe, "pooling": r.pooling,
+            "router": {**(router_record(router) if router is not None else {"folder": None}),
+                       "layer": r.layer, "probe": r.probe, "pooling": r.pooling,
                        "image_transform": r.image_transform, "classes": list(r.classes),
                        "accuracy": r.accuracy, "seed": r.seed, "model": r.model,
                        "config_hash": r.config_hash,
@@ -266,20 +295,31 @@ class Actor:
         return next(self.act_many([Query(image, instruction, depth)], intrinsics=intrinsics,
                                   top_k=top_k))
 
-    def act_many(self, queries: Sequence[Query], *, intrinsics: Any = None,
-                 top_k: int = 1) -> Iterator[ActResult]:
-        """Answer queries in order: the VLA in batches of ``batch_size``, the decoder once per
-        distinct image of a batch. A query's ``vla`` and ``router`` timings are its share of its
-        batch's."""
+    def act_many(self, queries: Sequence[Query], *, intrinsics: Any = None, top_k: int = 1,
+                 skip: int = 0) -> Iterator[ActResult]:
+        """Answer queries in order: the VLA in batches of ``batch_size`` (batch ``k`` is always
+        queries ``k * batch_size ..``), the decoder once per distinct image of a batch. A
+        query's ``vla`` and ``router`` timings are its share of its batch's.
+
+        ``skip``: the first ``skip`` answers are not given (a resume that holds them); the batch
+        they end in still runs whole through the VLA, so every answer given is the one an
+        uninterrupted call gives, bit for bit.
+        """
         if not 1 <= top_k <= len(self.router.classes):
-            raise ValueError(f"top_k: expected 1..{len(self.router.classes)}, got {top_k}")
-        for start in range(0, len(queries), self.batch_size):
+            raise ValueError(f"--top-k: expected 1..{len(self.router.classes)} (the router's "
+                             f"classes), got {top_k}")
+        if intrinsics is not None:
+            check_intrinsics(intrinsics_tuple(intrinsics))
+        if skip >= len(queries):
+            return
+        for start in range(skip - skip % self.batch_size, len(queries), self.batch_size):
             batch = list(queries[start : start + self.batch_size])
             probs, vla_s, router_s = self.route([(q.image, q.instruction) for q in batch])
             decoded: dict[str, tuple[Any, float]] = {}
-            for query, row in zip(batch, probs, strict=True):
-                yield self._answer(query, row, decoded, intrinsics, top_k,
-                                   vla_s / len(batch), router_s / len(batch))
+            for index, (query, row) in enumerate(zip(batch, probs, strict=True), start=start):
+                if index >= skip:
+                    yield self._answer(query, row, decoded, intrinsics, top_k,
+                                       vla_s / len(batch), router_s / len(batch))
 
     def _answer(self, query: Query, row: np.ndarray, decoded: dict[str, tuple[Any, float]],
                 intrinsics: Any, top_k: int, vla_s: float, router_s: float) -> ActResult:
@@ -295,14 +335,14 @@ class Actor:
         start = time.perf_counter()
         depth, depth_name = _depth(query.depth, rgb.shape[:2], image)
         if intrinsics is None:
-            k = intrinsics_tuple(default_intrinsics(*rgb.shape[:2]))
-            source = (f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to "
-                      f"{rgb.shape[1]}x{rgb.shape[0]}")
+            k, source, point_note = default_camera(*rgb.shape[:2])
         else:
-            k, source = intrinsics_tuple(intrinsics), "given"
+            k, source, point_note = intrinsics_tuple(intrinsics), "given", None
         order = np.argsort(-row, kind="stable")[:top_k]
         ranked = [self.router.classes[i] for i in order]
         packets = self.packets(prediction, ranked, depth, k)
+        if point_note is not None:
+            packets = [replace(p, point=None) for p in packets]
         packet_s = time.perf_counter() - start
         timings = dict(zip(STAGES, (vla_s, router_s, decoder_s, packet_s), strict=True))
         timings["total"] = sum(timings.values())
@@ -312,14 +352,39 @@ class Actor:
             routed=ranked[0], routed_id=int(self.router.class_ids[order[0]]), ranked=ranked,
             packets=packets, layer=int(self.router.layer), intrinsics=k,
             intrinsics_source=source, fit=prediction.fit, window=prediction.window,
-            timings=timings, prediction=prediction)
+            timings=timings, prediction=prediction,
+            point_note=point_note if depth is not None else None)
 
     def overlay(self, result: ActResult, image: ImageLike) -> np.ndarray:
-        """RGB overlay of ``result`` on ``image``: the routed class's mask (or the top-k's),
-        each packet's contact point and normal arrow."""
+        """RGB overlay of ``result`` on ``image`` (:func:`act.overlay.render_act_overlay`):
+        the instruction, the routed class and its probability, each packet's mask at this
+        actor's tau, contact point and normal arrow (or why there is none), and a legend."""
+        return self.render_overlay(result, image).image
 
-        return render_overlay(_rgb(image)[0], result.prediction, result.packets,
-                              result.intrinsics, self.tau)
+    def render_overlay(self, result: ActResult, image: ImageLike) -> ActOverlay:
+        """:meth:`overlay` with a record of what it shows (the masks drawn, its text)."""
+        return render_act_overlay(_rgb(image)[0], result, self.tau)
+
+
+def default_camera(height: int, width: int) -> tuple[tuple[float, float, float, float], str,
+                                                     str | None]:
+    """The intrinsics used without ``--intrinsics``: Kinect v1 scaled to the image, where they
+    came from, and why no 3-D point is given (None for a 4:3 image, where they stay isotropic).
+
+    >>> default_camera(240, 320)[2] is None
+    True
+    >>> default_camera(512, 512)[2]
+    'no --intrinsics and the image is not 4:3 (512x512): the Kinect v1 defaults would be \
+anisotropic (fx 420, fy 560); pass --intrinsics FX,FY,CX,CY for a 3-D point'
+    """
+    k = intrinsics_tuple(default_intrinsics(height, width))
+    source = f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to {width}x{height}"
+    if abs(k[0] / k[1] - 1.0) <= ISOTROPY_TOLERANCE:
+        return k, source, None
+    note = (f"no --intrinsics and the image is not 4:3 ({width}x{height}): the Kinect v1 "
+            f"defaults would be anisotropic (fx {k[0]:.4g}, fy {k[1]:.4g}); pass --intrinsics "
+            "FX,FY,CX,CY for a 3-D point")
+    return k, f"{source} (anisotropic: no 3-D point)", note
 
 
 def _query_image(image: ImageLike) -> Any:

@@ -14,6 +14,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import sys
 
 from act.config import ActConfig, ActEvalConfig
 from affprobe.cli_util import run_cli
@@ -27,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "affordance, run the decoder once and collapse its maps into the routed class's grasp "
         "packet (and the top-k's). Prints a summary; with --out writes act.json, overlay.png "
         "and run.json. --queries FILE.csv (columns image, instruction[, depth]) answers every "
-        "row to answers.jsonl (resumable).")
+        "readable row to answers.jsonl (resumable), lists the rows that cannot be answered in "
+        "failures.csv and exits 1 when any failed (2: refused before answering).")
     a.add_argument("image", nargs="?", metavar="IMAGE", help="the image file")
     a.add_argument("instruction", nargs="?", metavar="INSTRUCTION", help="the instruction")
     a.add_argument("--depth", metavar="PNG", help="depth of the image (uint16 mm PNG or .npy m)")
@@ -62,7 +64,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _act(args: argparse.Namespace) -> int:
-    from act.answer import act, act_queries  # lazy: `affprobe --help` loads no model code
+    from act.answer import act  # lazy: `affprobe --help` loads no model code
+    from act.queries import act_queries  # lazy: as above
 
     config = config_from_arguments(args.spec, args)
     if args.queries is not None:
@@ -71,14 +74,22 @@ def _act(args: argparse.Namespace) -> int:
                              "the other")
         if args.out is None:
             raise ValueError("--queries needs --out DIR (where answers.jsonl goes)")
-        print(f"wrote {act_queries(config, args.queries, args.out)}")
-        return 0
+        outcome = act_queries(config, args.queries, args.out)
+        if outcome.no_point:
+            print(f"affprobe act: warning: {outcome.no_point} answers have no 3-D point: no "
+                  "--intrinsics and their images are not 4:3 (their packets' point_note says "
+                  "why)", file=sys.stderr)
+        print(outcome.summary())
+        return 1 if outcome.failures else 0
     if args.image is None or args.instruction is None:
         raise ValueError("give IMAGE and INSTRUCTION, or --queries FILE.csv")
     result = act(config, args.image, args.instruction, args.depth, args.out)
+    if result.point_note is not None:
+        print(f"affprobe act: warning: no 3-D point: {result.point_note}", file=sys.stderr)
     print(result.summary())
     if args.out is not None:
-        print(f"wrote {args.out}/act.json")
+        written = ["act.json", *(["overlay.png"] if config.overlays else [])]
+        print("wrote " + ", ".join(f"{args.out}/{name}" for name in written))
     return 0
 
 
@@ -87,7 +98,8 @@ def _act_eval(args: argparse.Namespace) -> int:
 
     summary = run_act_eval(config_from_arguments(args.spec, args), args.out)
     print(summary_table(summary).markdown(), end="")
-    print(f"wrote {args.out}/REPORT.md")
+    print("wrote " + ", ".join(f"{args.out}/{name}" for name in
+                               ("REPORT.md", "summary.json", "items.csv", "act_eval.png")))
     return 0
 
 

@@ -1,13 +1,65 @@
 """The settings of ``affprobe act``, ``act-eval`` and ``demo-act`` (each written to its
-``run.json``)."""
+``run.json``).
+
+Every number is checked in ``validate()`` before anything is read or loaded: finite and inside
+the interval its field declares (:func:`affprobe.config.check_numbers`), and the intrinsics as a
+pinhole camera in pixels (:func:`check_intrinsics`). A bad value is one line naming the flag::
+
+    >>> ActConfig(models=ModelsConfig(tau=float("nan"))).validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: --tau: expected a finite number, got nan
+    >>> ActConfig(intrinsics=(0.0, 0.0, 0.0, 0.0)).validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: --intrinsics: expected fx,fy,cx,cy in pixels with fx, fy >= 1 ...
+"""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
-from affprobe.config import float_list, nested, option
+from affprobe.config import check_numbers, float_list, nested, option
 from affprobe.device import DTYPES
 from segmentation.config import DEFAULT_TAU
+
+#: The mask threshold's range: ``segment predict``'s (a pixel is in the mask where p > tau).
+TAU_INTERVAL = "[0, 1)"
+#: The smallest focal length accepted, in pixels. Under one pixel, a 640-pixel-wide image would
+#: span more than 179.6 degrees: no pinhole camera; normalised intrinsics (fx ~ 1, cx ~ 0.5)
+#: fail here instead of giving points hundreds of times too far out.
+MIN_FOCAL_PX = 1.0
+
+
+def check_intrinsics(values: Sequence[float] | None, flag: str = "--intrinsics") -> None:
+    """``None``, or four finite numbers ``fx, fy, cx, cy`` in pixels with ``fx, fy >=``
+    :data:`MIN_FOCAL_PX`; else a ``ValueError`` naming ``flag`` and what was expected.
+
+    >>> check_intrinsics((525.0, 525.0, 319.5, 239.5))
+    >>> check_intrinsics((525.0, 525.0, 320.0))
+    Traceback (most recent call last):
+    ...
+    ValueError: --intrinsics: expected fx,fy,cx,cy ... got 3 numbers [525.0, 525.0, 320.0]
+    """
+    if values is None:
+        return
+    values = [float(v) for v in values]
+    expected = (f"{flag}: expected fx,fy,cx,cy in pixels with fx, fy >= {MIN_FOCAL_PX:g} "
+                f"(focal lengths) and cx, cy finite (the principal point)")
+    if len(values) != 4:
+        raise ValueError(f"{expected}, got {len(values)} numbers {values}")
+    if not all(math.isfinite(v) for v in values) or min(values[:2]) < MIN_FOCAL_PX:
+        raise ValueError(f"{expected}, got {values}")
+
+
+def check_frames(frames: Any) -> int:
+    """``--frames``: a whole number >= 1."""
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"--frames: expected a whole number >= 1, got {frames!r}")
+    return frames
 
 
 @dataclass
@@ -25,11 +77,14 @@ class ModelsConfig:
     weights: str = option("best", choices=("best", "last"), help="which weights of the run")
     device: str = option("cpu", help="cpu, cuda, cuda:N or auto (both models)")
     dtype: str = option("float32", choices=DTYPES, help="the VLA's dtype")
-    batch_size: int = option(8, metavar="N", help="queries per VLA forward")
-    tau: float = option(DEFAULT_TAU, help="mask threshold of the grasp packets (Eq. 2)")
+    batch_size: int = option(8, metavar="N", help="queries per VLA forward",
+                             interval="[1, inf)")
+    tau: float = option(DEFAULT_TAU, help="mask threshold of the grasp packets (Eq. 2)",
+                        interval=TAU_INTERVAL)
     fit: str = option("auto", choices=("auto", "crop", "square"),
                       help="the decoder's window (segment predict's --fit)")
     allow_download: bool = option(False, help="fetch a missing VLA from the Hugging Face hub")
+    progress: bool = option(True, help="show progress bars (results and summaries always print)")
 
 
 @dataclass
@@ -37,11 +92,19 @@ class ActConfig:
     """``affprobe act``: one query, or a queries file."""
 
     models: ModelsConfig = nested(ModelsConfig, prefix="")
-    top_k: int = option(1, metavar="K", help="packets for the K most probable classes")
+    top_k: int = option(1, metavar="K", help="packets for the K most probable classes",
+                        interval="[1, inf)")
     intrinsics: tuple[float, ...] | None = option(
         None, parse=float_list, metavar="FX,FY,CX,CY",
-        help="camera intrinsics of the image (default: Kinect v1 scaled to the image)")
+        help="camera intrinsics of the image in pixels, fx, fy >= 1 (default: Kinect v1 "
+             "scaled to the image)")
     overlays: bool = option(True, help="write an overlay PNG per query")
+
+    def validate(self) -> ActConfig:
+        """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
+        check_intrinsics(self.intrinsics)
+        return self
 
 
 @dataclass
@@ -60,3 +123,9 @@ class ActEvalConfig:
     seed: int | None = option(None, help="phrase-split seed of the held-out instructions "
                                          "(default: the router's; a seed whose held-out "
                                          "phrasings include any the router saw is refused)")
+
+    def validate(self) -> ActEvalConfig:
+        """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
+        check_frames(self.frames)
+        return self

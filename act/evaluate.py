@@ -44,9 +44,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from act.answer import check_parts, load_actor
-from act.config import ActEvalConfig
+from act.config import ActEvalConfig, check_frames
 from act.eval_normals import NormalsReference, normals_reference
 from act.eval_rows import (
     check_seed,
@@ -84,8 +85,7 @@ def eval_items(data: str | os.PathLike[str], seed: int, split: str = "test",
     """The dataset and its pairs: each held-out instruction (phrase split of ``seed``) with the
     first ``frames`` frames of its object in ``split`` (``all``: every instance)."""
 
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        raise ValueError(f"--frames: expected a whole number >= 1, got {frames!r}")
+    check_frames(frames)
     dataset = UMDDataset(data)
     held = held_out_phrasings(seed)
     items = []
@@ -177,16 +177,23 @@ def _frame_truth(plan: EvalPlan, frame: Any) -> tuple[np.ndarray, np.ndarray]:
     return label, normals
 
 
-def score_plan(actor: Any, plan: EvalPlan, decode: Decode | None = None) -> pd.DataFrame:
-    """Score the plan's pairs (see :func:`evaluate`); the decoder runs once per frame."""
+def score_plan(actor: Any, plan: EvalPlan, decode: Decode | None = None, *,
+               progress: bool = False) -> pd.DataFrame:
+    """Score the plan's pairs (see :func:`evaluate`); the decoder runs once per frame. With
+    ``progress``, a bar for the routing (per pair) and one for the scoring."""
     items = plan.items
-    probs = np.concatenate([
-        actor.route([(str(i.frame.rgb_path), i.instruction.text)
-                     for i in items[k : k + actor.batch_size]])[0]
-        for k in range(0, len(items), actor.batch_size)])
+    with tqdm(total=len(items), desc="route", unit="pair", disable=not progress) as bar:
+        batches = []
+        for k in range(0, len(items), actor.batch_size):
+            batch = items[k : k + actor.batch_size]
+            batches.append(actor.route([(str(i.frame.rgb_path), i.instruction.text)
+                                        for i in batch])[0])
+            bar.update(len(batch))
+    probs = np.concatenate(batches)
     maps: dict[Any, tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]] = {}
     rows = []
-    for item, row in zip(items, probs, strict=True):
+    for item, row in tqdm(zip(items, probs, strict=True), total=len(items), desc="score",
+                          unit="pair", disable=not progress):
         frame = item.frame
         if frame not in maps:
             if decode is not None:
@@ -302,13 +309,14 @@ def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
     """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary
     (:func:`summarise`'s, with ``seed``, ``rows``, ``layer_choice`` and ``normals``)."""
 
+    config.validate()
     UMDDataset(config.data)  # a missing data folder: one error, before any output
     router, train_config = check_parts(config)
     plan = plan_eval(router, config.data, seed=config.seed, split=config.split,
                      frames=config.frames, train_config=train_config)
     with output_folder(out, AFFPROBE_ACT_EVAL) as folder:
         actor = load_actor(config)
-        items = score_plan(actor, plan, decode)
+        items = score_plan(actor, plan, decode, progress=config.models.progress)
         summary = {**summarise(items), "seed": plan.rows["seed"], "rows": plan.rows,
                    "layer_choice": layer_choice(actor.router),
                    "normals": plan.reference.record()}

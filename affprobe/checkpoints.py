@@ -57,6 +57,9 @@ def resolve_checkpoint(
         local = local / subfolder
     if local.is_dir():
         return local
+    if local.exists():
+        raise FileExistsError(f"{what} {local} is a file; expected a checkpoint folder (its "
+                              "config.json and weights)")
     tried.append(f"local folder {local}")
 
     repo_id = str(source)

@@ -157,10 +157,12 @@ def _numbers(value: Any) -> list[Any]:
     return [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
 
 
-def check_numbers(config: Any) -> None:
+def check_numbers(config: Any, prefix: str = "") -> None:
     """Every number of ``config`` (nested configs too) finite and inside its field's interval.
 
-    A ``ValueError`` names the flag, the range and the value. Call it first in ``validate()``.
+    A ``ValueError`` names the flag (a nested config's with its prefix, as
+    :func:`add_config_arguments` spells it; ``prefix`` is that of ``config`` itself), the range
+    and the value. Call it first in ``validate()``.
 
     Example:
         >>> @dataclass
@@ -179,9 +181,10 @@ def check_numbers(config: Any) -> None:
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            check_numbers(value)
+            sub = f.metadata.get("prefix", "") if f.metadata.get("nested") else ""
+            check_numbers(value, prefix + (f"{f.name.replace('_', '-')}-" if sub is None else sub))
             continue
-        flag = "--" + (f.metadata.get("flag") or f.name.replace("_", "-"))
+        flag = "--" + prefix + (f.metadata.get("flag") or f.name.replace("_", "-"))
         interval = f.metadata.get("interval")
         for number in _numbers(value):
             if not math.isfinite(number):

@@ -6,7 +6,8 @@ file or value and what to do, and exit code 2. :func:`one_line` recognises exact
 
 - the project's own errors, :class:`AffprobeError` and its subclasses;
 - an ``OSError`` with one of the errnos of ``_OS_HINTS`` (no space, no permission, read-only,
-  a missing path...), with the hint for it;
+  a missing path, a name too long for the file system, a loop of links...), with the hint for
+  it;
 - ``ValueError``, ``FileNotFoundError`` and ``FileExistsError``: the configs' ``validate()``,
   the flag parsers and the readers raise these with a message naming the value or file (a bad
   flag, a missing input), and the commands' tests expect one line for them.
@@ -43,7 +44,22 @@ class FolderOwnershipError(AffprobeError):
 
 
 class CorruptFileError(AffprobeError, ValueError):
-    """A file exists but cannot be read as what it should be (truncated, altered, not JSON...)."""
+    """A file exists but cannot be read as what it should be (truncated, altered, not JSON, a
+    record with a malformed field...)."""
+
+
+class WrongPathError(AffprobeError, ValueError):
+    """A path exists but is not what it must be: a folder where a file is expected, a broken
+    symbolic link, a pipe."""
+
+
+class ImageTooLargeError(AffprobeError, ValueError):
+    """An image declares more pixels than the reader's limit (a decompression bomb, or a limit
+    to raise: :data:`affprobe.images.MAX_PIXELS_ENV`)."""
+
+
+class PickleRefusedError(AffprobeError, ValueError):
+    """Pickled weights, which can run code when loaded, given without ``--allow-pickle``."""
 
 
 _OS_HINTS = {
@@ -57,6 +73,9 @@ _OS_HINTS = {
     errno.EISDIR: "a folder stands where a file is expected; check the path",
     errno.EEXIST: "choose another output folder",
     errno.ENOTEMPTY: "choose another output folder",
+    errno.ENAMETOOLONG: "a name in the path is longer than the file system allows (255 bytes "
+                        "per name, usually): choose a shorter path",
+    errno.ELOOP: "the path runs through a loop of symbolic links; check the path",
 }
 
 

@@ -1,4 +1,16 @@
-"""Small I/O helpers shared by both halves: durable atomic writes, the cache folder, run records."""
+"""Small I/O helpers shared by both halves: durable atomic writes, the cache folder, run records.
+
+Temporary names. Every file or folder affprobe writes is first written under a temporary name
+beside its target that carries affprobe's mark and the writer's PID,
+``.<name>.affprobe-<pid>-<random>.tmp`` (:func:`make_temporary`), so a killed run's leftovers are
+recognisable as affprobe's (:func:`is_temporary`) and nothing else is ever taken for one: a
+user's ``.draft.tmp`` is not. :func:`affprobe.runfolder.remove_temporaries` removes them.
+
+Example:
+    >>> tmp = make_temporary(scratch / "table.csv")
+    >>> is_temporary(tmp), temporary_pid(tmp) == os.getpid(), is_temporary(".draft.tmp")
+    (True, True, False)
+"""
 
 from __future__ import annotations
 
@@ -8,6 +20,8 @@ import hashlib
 import json
 import os
 import platform
+import re
+import stat
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -16,7 +30,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from affprobe.errors import CorruptFileError
+from affprobe.errors import CorruptFileError, WrongPathError
 from affprobe.faults import write_boundary
 
 _VERSIONED = (
@@ -33,6 +47,46 @@ _VERSIONED = (
     "pillow",
     "matplotlib",
 )
+
+
+#: The mark in the name of every temporary file and folder affprobe writes.
+TEMP_MARK = "affprobe"
+_TEMP_NAME = re.compile(rf"^\..+\.{TEMP_MARK}-(\d+)-[A-Za-z0-9_]+\.tmp$", re.DOTALL)
+#: Characters of the target's name kept in a temporary name (a name is at most 255 bytes).
+_TEMP_STEM = 120
+
+
+def temporary_prefix(name: str) -> str:
+    """The start of a temporary name for target ``name`` (``.<name>.affprobe-<pid>-``); pass it
+    with ``suffix=".tmp"`` to ``tempfile.mkstemp`` / ``mkdtemp`` (or use :func:`make_temporary`)."""
+    return f".{name[:_TEMP_STEM]}.{TEMP_MARK}-{os.getpid()}-"
+
+
+def make_temporary(path: str | os.PathLike[str], *, folder: bool = False) -> Path:
+    """Create an empty temporary file (or, with ``folder``, folder) beside ``path``, private to
+    this user (mode 0600 / 0700), named as affprobe's (see the module)."""
+    path = Path(path)
+    prefix, parent = temporary_prefix(path.name), path.parent
+    if folder:
+        return Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=parent))
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def is_temporary(path: str | os.PathLike[str], *, of: str | None = None) -> bool:
+    """True for a name :func:`make_temporary` makes (``.<name>.affprobe-<pid>-<random>.tmp``);
+    with ``of``, only for a temporary of the target named ``of``."""
+    name = Path(path).name
+    if of is not None and not name.startswith(f".{of[:_TEMP_STEM]}.{TEMP_MARK}-"):
+        return False
+    return _TEMP_NAME.match(name) is not None
+
+
+def temporary_pid(path: str | os.PathLike[str]) -> int | None:
+    """The PID of the process that made the temporary ``path``; None for other names."""
+    match = _TEMP_NAME.match(Path(path).name)
+    return int(match.group(1)) if match else None
 
 
 def cache_dir() -> Path:
@@ -88,9 +142,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    try:
+        tmp_path = make_temporary(path)
+    except OSError as err:  # name the target, not the temporary name it could not create
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from None
     try:
         yield tmp_path
         umask = os.umask(0)
@@ -176,6 +231,36 @@ def sha256_json(obj: Any) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def existing_file(path: str | os.PathLike[str], missing: str, expected: str) -> Path:
+    """``path`` if it is a file (or a link to one); else one error that says what stands there.
+
+    Absent: ``FileNotFoundError(missing)``. A folder, a broken symbolic link or anything else
+    that is not a regular file (a pipe would block a reader): a
+    :class:`~affprobe.errors.WrongPathError` naming it and ``expected`` (e.g. ``"a JSON file"``).
+
+    Example:
+        >>> existing_file(scratch, "no such file", "a JSON file")
+        Traceback (most recent call last):
+        ...
+        affprobe.errors.WrongPathError: ... is a folder; expected a JSON file
+    """
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        if path.is_symlink():
+            raise WrongPathError(f"{path} is a broken symbolic link (to {os.readlink(path)}); "
+                                 f"expected {expected}") from None
+        raise FileNotFoundError(missing) from None
+    except NotADirectoryError:
+        raise FileNotFoundError(missing) from None
+    if stat.S_ISDIR(mode):
+        raise WrongPathError(f"{path} is a folder; expected {expected}")
+    if not stat.S_ISREG(mode):
+        raise WrongPathError(f"{path} is not a regular file; expected {expected}")
+    return path
+
+
 def read_json(path: str | os.PathLike[str], *, fix: str = "restore it or recreate it") -> Any:
     """Parse a JSON file; a missing or corrupt file raises one error naming it and ``fix``.
 
@@ -186,9 +271,7 @@ def read_json(path: str | os.PathLike[str], *, fix: str = "restore it or recreat
         ...
         affprobe.errors.CorruptFileError: .../half.json: not valid JSON (...); delete the folder
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing; {fix}")
+    path = existing_file(path, f"{Path(path)} is missing; {fix}", f"a JSON file; {fix}")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:

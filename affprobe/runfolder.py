@@ -11,17 +11,24 @@ folder for a command, the one way every command does:
   a second process on the same folder gets one line naming the folder and the holder's PID, and
   the OS releases the lock if the holder dies, so a killed run never leaves a stale lock;
 - it checks that the folder is writable before any model loads;
-- under the lock, it removes the temporary files a killed run left (``.<name>.<random>.tmp``,
-  see :func:`affprobe.io.atomic_path`; a folder holding nothing else counts as empty);
+- only then, under the lock, it removes the temporary files and folders a killed run left
+  there: names carrying affprobe's mark (``.<name>.affprobe-<pid>-<random>.tmp``, see
+  :func:`affprobe.io.make_temporary`), never anything else, and never through a symbolic link
+  (:func:`remove_temporaries`). A folder holding nothing but the lock and such names counts as
+  empty; a user's ``.draft.tmp`` makes it non-empty, so it is refused untouched;
 - a folder this call created is removed again if the command fails before writing anything,
   where the kind says so (:attr:`affprobe.kinds.FolderKind.remove_unused`: the segment
   commands').
+
+Cleaning up inside an output folder: :func:`is_within` says whether a path lies in the folder
+without a symbolic link on the way, :func:`remove_within` removes a file or folder only then (a
+symbolic link is never followed, nor removed).
 
 Example:
     >>> from affprobe.kinds import PROBE_REPORT, PROBE_SWEEP
     >>> with output_folder(scratch / "sweep", PROBE_SWEEP) as out:
     ...     _ = mark_folder(out, PROBE_SWEEP, {"seeds": [41]})
-    >>> _ = (scratch / "sweep" / ".results.csv.x1.tmp").write_text("half")   # a killed write
+    >>> _ = make_temporary(scratch / "sweep" / "results.csv").write_text("half")  # a killed write
     >>> with output_folder(scratch / "sweep", PROBE_SWEEP):
     ...     pass
     >>> sorted(p.name for p in (scratch / "sweep").iterdir()), folder_kind(scratch / "sweep")
@@ -39,16 +46,18 @@ import contextlib
 import errno
 import os
 import shutil
-import tempfile
+import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from affprobe.errors import CorruptFileError, FolderInUseError, FolderOwnershipError
-from affprobe.io import read_json, write_run_info
+from affprobe.errors import FolderInUseError, FolderOwnershipError, WrongPathError
+from affprobe.io import is_temporary, make_temporary, temporary_pid, write_run_info
 from affprobe.kinds import check_kind, folder_kind_info
+from affprobe.records import read_object, require
 
 RUN_FILE = "run.json"
+_RESTORE_RUN = "restore it, or delete the folder to start over"
 LOCK_FILE = ".affprobe.lock"
 #: Names that do not make a folder "non-empty" for the ownership check.
 _IGNORED = (LOCK_FILE,)
@@ -59,9 +68,8 @@ def read_run_record(folder: str | os.PathLike[str]) -> dict[str, Any] | None:
     path = Path(folder) / RUN_FILE
     if not path.is_file():
         return None
-    record = read_json(path, fix="restore it, or delete the folder to start over")
-    if not isinstance(record, dict):
-        raise CorruptFileError(f"{path}: expected a JSON object; restore it or delete the folder")
+    record = read_object(path, fix=_RESTORE_RUN)
+    require(record, "kind", (str, type(None)), path, fix=_RESTORE_RUN, optional=True)
     return record
 
 
@@ -71,24 +79,89 @@ def folder_kind(folder: str | os.PathLike[str]) -> str | None:
     return None if record is None else record.get("kind")
 
 
-def is_temporary(path: str | os.PathLike[str]) -> bool:
-    """True for the temporary name of an unfinished atomic write (``.<name>.<random>.tmp``)."""
-    name = Path(path).name
-    return name.startswith(".") and name.endswith(".tmp")
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
-def remove_temporaries(folder: str | os.PathLike[str]) -> list[Path]:
-    """Delete the temporaries a killed run left in ``folder`` (not below it); call it while
-    holding the folder's lock, when no other process can be writing there. Returns them."""
-    stale = [p for p in Path(folder).iterdir() if is_temporary(p) and p.is_file()]
+def remove_temporaries(folder: str | os.PathLike[str], *, of: str | None = None,
+                       dead_only: bool = False) -> list[Path]:
+    """Delete the temporary files and folders a killed run left in ``folder`` (not below it).
+
+    Only names carrying affprobe's mark (:func:`affprobe.io.is_temporary`) are touched, and no
+    symbolic link (a link is neither followed nor removed). ``of``: only the temporaries of the
+    target of that name. Call it while holding the folder's lock, when no other process can be
+    writing there; in a folder without a lock (a synthetic set's parent), ``dead_only`` keeps
+    the temporaries of every process still running. Returns what was removed.
+    """
+    stale = []
+    with os.scandir(folder) as entries:
+        for entry in entries:
+            if not is_temporary(entry.name, of=of) or entry.is_symlink():
+                continue
+            pid = temporary_pid(entry.name)
+            if dead_only and pid is not None and (pid == os.getpid() or _alive(pid)):
+                continue
+            stale.append(Path(entry.path))
     for path in stale:
-        path.unlink(missing_ok=True)
+        remove_within(path, path.parent)
     return stale
 
 
+def is_within(path: str | os.PathLike[str], root: str | os.PathLike[str]) -> bool:
+    """True when ``path`` lies inside ``root`` and no part of it below ``root`` (``path``
+    itself included) is a symbolic link: what a cleanup of ``root`` may touch.
+
+    Example:
+        >>> (scratch / "run" / "epochs").mkdir(parents=True)
+        >>> (scratch / "run" / "linked").symlink_to(scratch / "elsewhere")
+        >>> is_within(scratch / "run" / "epochs", scratch / "run")
+        True
+        >>> is_within(scratch / "run" / "linked" / "x", scratch / "run")
+        False
+    """
+    path, root = Path(path), Path(root)
+    try:
+        parts = path.relative_to(root).parts
+    except ValueError:
+        return False
+    if ".." in parts:
+        return False
+    current = root
+    for part in parts:
+        current = current / part
+        if current.is_symlink():
+            return False
+    return True
+
+
+def remove_within(path: str | os.PathLike[str], root: str | os.PathLike[str]) -> bool:
+    """Remove the file or folder ``path`` if it lies inside ``root`` (:func:`is_within`); a
+    folder's contents go with it, links inside it removed, never followed. Returns whether
+    anything was removed (a symbolic link, or a path outside ``root``, is left alone)."""
+    path = Path(path)
+    if not is_within(path, root):
+        return False
+    try:
+        mode = path.lstat().st_mode
+    except FileNotFoundError:
+        return False
+    if stat.S_ISDIR(mode):
+        shutil.rmtree(path)  # removes the links inside, never what they point to
+    else:
+        path.unlink(missing_ok=True)
+    return True
+
+
 def _contents(folder: Path) -> list[Path]:
-    """What makes a folder non-empty: not the lock, nor a killed write's temporary."""
-    return [p for p in folder.iterdir() if p.name not in _IGNORED and not is_temporary(p)]
+    """What makes a folder non-empty: not the lock, nor a killed run's temporary."""
+    return [p for p in folder.iterdir()
+            if p.name not in _IGNORED and (not is_temporary(p) or p.is_symlink())]
 
 
 def check_ownership(folder: str | os.PathLike[str], kind: str,
@@ -96,6 +169,10 @@ def check_ownership(folder: str | os.PathLike[str], kind: str,
     """Refuse ``folder`` unless it is absent, empty, or made by ``kind`` (or one of ``accept``)."""
     folder = Path(folder)
     if not folder.exists():
+        if folder.is_symlink():
+            raise WrongPathError(
+                f"output folder {folder} is a broken symbolic link (to {os.readlink(folder)}); "
+                "create its target, remove the link, or choose another output folder")
         return
     if not folder.is_dir():
         raise FolderOwnershipError(f"output folder {folder} is a file; choose a folder path")
@@ -121,24 +198,29 @@ def check_writable(folder: str | os.PathLike[str]) -> None:
     it (read-only file system, no permission, full disk)."""
     folder = Path(folder)
     try:
-        fd, probe = tempfile.mkstemp(prefix=".writable.", suffix=".tmp", dir=folder)
+        probe = make_temporary(folder / "writable")
     except OSError as err:
         raise OSError(err.errno, f"output folder is not writable ({err.strerror})",
                       str(folder)) from None
-    os.close(fd)
-    os.unlink(probe)
+    probe.unlink()
 
 
 @contextlib.contextmanager
 def lock_folder(folder: str | os.PathLike[str]) -> Iterator[Path]:
-    """Hold ``folder``'s advisory lock for the block; another holder is named with its PID."""
+    """Hold ``folder``'s advisory lock for the block; another holder is named with its PID.
+    The lock file is never opened through a symbolic link."""
     import fcntl
 
     folder = Path(folder)
     path = folder / LOCK_FILE
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
     except OSError as err:
+        if err.errno in (errno.ELOOP, errno.EISDIR):
+            what = "a symbolic link" if err.errno == errno.ELOOP else "a folder"
+            raise WrongPathError(
+                f"{path} is {what}; affprobe's lock file is a plain file it makes itself: "
+                "choose another output folder") from None
         raise OSError(err.errno, f"output folder is not writable ({err.strerror})",
                       str(folder)) from None
     try:
@@ -172,20 +254,20 @@ def output_folder(
     Creates it, locks it, checks ownership (``accept`` names other kinds whose folders this
     command may write into) and writability, and removes a killed run's temporaries. Ownership
     is checked again under the lock, so two processes cannot both claim an empty folder for
-    different commands. A folder this call created is removed if the block fails leaving
-    nothing but the lock, for the kinds whose :class:`~affprobe.kinds.FolderKind` says
-    ``remove_unused``. ``lock=False`` (non-main ``torchrun`` ranks, whose rank 0 holds the
-    lock) only checks: it neither removes temporaries nor the folder, which another process owns.
+    different commands. A folder this call created (and the parents it created) is removed if
+    the block fails leaving nothing but the lock, for the kinds whose
+    :class:`~affprobe.kinds.FolderKind` says ``remove_unused``. ``lock=False`` (non-main
+    ``torchrun`` ranks, whose rank 0 holds the lock) only checks: it neither removes temporaries
+    nor the folder, which another process owns.
     """
     remove_unused = folder_kind_info(kind).remove_unused
     folder = Path(folder).expanduser()
     check_ownership(folder, kind, accept)
-    created = not folder.exists()
+    created = _missing_folders(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise OSError(err.errno, f"cannot create the output folder ({err.strerror})",
-                      str(folder)) from None
+        raise _cannot_create(folder, err) from None
     if not lock:
         check_ownership(folder, kind, accept)
         check_writable(folder)
@@ -198,10 +280,37 @@ def output_folder(
             remove_temporaries(folder)
             yield folder
     except BaseException:
-        unused = folder.is_dir() and {p.name for p in folder.iterdir()} <= {LOCK_FILE}
-        if remove_unused and created and unused:
-            shutil.rmtree(folder, ignore_errors=True)
+        if remove_unused and created:
+            _remove_unused(folder, created)
         raise
+
+
+def _cannot_create(folder: Path, err: OSError) -> Exception:
+    """The error of a failed ``mkdir``: a broken link on the way is named as one."""
+    for part in (folder, *folder.parents):
+        if err.errno == errno.EEXIST and part.is_symlink() and not part.exists():
+            return WrongPathError(
+                f"cannot create the output folder {folder}: {part} is a broken symbolic link "
+                f"(to {os.readlink(part)}); create its target, or choose another output folder")
+    return OSError(err.errno, f"cannot create the output folder ({err.strerror})", str(folder))
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, innermost first."""
+    missing = []
+    while not folder.exists() and not folder.is_symlink() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
+def _remove_unused(folder: Path, created: list[Path]) -> None:
+    """Remove the folders :func:`output_folder` created if nothing but the lock was written."""
+    with contextlib.suppress(OSError):
+        if {p.name for p in folder.iterdir()} <= {LOCK_FILE}:
+            (folder / LOCK_FILE).unlink(missing_ok=True)
+            for path in created:  # innermost first; rmdir removes only empty folders
+                path.rmdir()
 
 
 def mark_folder(folder: str | os.PathLike[str], kind: str, config: Any, **extra: Any) -> Path:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from affprobe.config import option
-from affprobe.io import cache_dir, commit, fsync_path, write_run_info
+from affprobe.errors import WrongPathError
+from affprobe.io import cache_dir, commit, fsync_path, make_temporary, write_run_info
 from affprobe.kinds import SEGMENT_SYNTH
+from affprobe.runfolder import remove_temporaries
 from affprobe.synth_geometry import (
     Part,
     Pose,
@@ -272,7 +273,9 @@ def render_dataset(
 
     Instances alternate train / test within each category (``_01`` train, ``_02`` test, ...),
     so both splits hold every category once there are two instances. The set is rendered in a
-    temporary folder beside ``out`` and renamed at the end, so ``out`` is complete or absent.
+    temporary folder beside ``out`` (``.<out>.affprobe-<pid>-<random>.tmp``) and renamed at the
+    end, so ``out`` is complete or absent; a rerun removes the temporary folders of killed runs
+    into ``out`` (those whose process is gone), and nothing else.
 
     Example:
         >>> root = render_dataset(scratch / "synth", 2, 1, height=24, width=32, progress=False)
@@ -289,10 +292,16 @@ def render_dataset(
         )
     config = SynthConfig(instances_per_category, frames_per_instance, seed, height, width,
                          tuple(check_category(c) for c in (categories or CATEGORIES)))
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.is_symlink() and not out.exists():
+        raise WrongPathError(f"output folder {out} is a broken symbolic link (to "
+                             f"{os.readlink(out)}); remove it or pick a new folder")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"output folder {out} is a file; pick a new folder")
+    if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"output folder {out} exists and is not empty; pick a new folder")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    remove_temporaries(out.parent, of=out.name, dead_only=True)  # what killed runs left
+    tmp = make_temporary(out, folder=True)
     try:
         _render_into(tmp, config, progress, tqdm)
         umask = os.umask(0)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
-import json
 import os
 import re
 import zipfile
@@ -34,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from affprobe.errors import CorruptFileError
 from affprobe.images import read_depth, read_rgb
-from affprobe.io import atomic_path, sha256_file, write_json
+from affprobe.io import atomic_path, existing_file, sha256_file, write_json
+from affprobe.records import read_object, require
 from affprobe.taxonomy import (
     AFFORDANCE_IDS,
     CATEGORIES,
@@ -267,7 +268,12 @@ def _parse_split(path: Path, instances: Sequence[str]) -> dict[str, str]:
     for name in instances:
         by_category.setdefault(_category_of(name), []).append(name)
     split: dict[str, str] = {}
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise CorruptFileError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start}); "
+                               "expected lines '<id> <name>'") from None
+    for lineno, line in enumerate(text.splitlines(), start=1):
         fields = line.split()
         if not fields:
             continue
@@ -294,22 +300,23 @@ def _parse_split(path: Path, instances: Sequence[str]) -> dict[str, str]:
 
 def _read_intrinsics(root: Path) -> Intrinsics:
     path = root / INTRINSICS_FILE
-    if not path.is_file():
+    if not path.exists():
         return KINECT_V1
+    fix = "restore it, or delete it to use the Kinect v1 camera"
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        return Intrinsics(*(float(data[k]) for k in ("fx", "fy", "cx", "cy")))
-    except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"corrupt intrinsics file {path}: {err!r}") from None
+        data = read_object(path, fix=fix)
+    except CorruptFileError as err:
+        raise CorruptFileError(f"corrupt intrinsics file {err}") from None
+    focal = [require(data, k, float, path, fix=fix, interval="(0, inf)") for k in ("fx", "fy")]
+    centre = [require(data, k, float, path, fix=fix) for k in ("cx", "cy")]
+    return Intrinsics(*(float(v) for v in (*focal, *centre)))
 
 
 def read_label(path: str | os.PathLike[str]) -> np.ndarray:
     """Read ``gt_label`` from a UMD ``_label.mat`` as uint8 [H, W], checking ids are 0..7."""
     from scipy.io import loadmat
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing file {path}")
+    path = existing_file(path, f"missing file {Path(path)}", "a UMD _label.mat file")
     try:
         mat = loadmat(path)
     except Exception as err:  # scipy raises several unrelated types on bad bytes
@@ -337,9 +344,8 @@ def read_label(path: str | os.PathLike[str]) -> np.ndarray:
 
 def read_normals(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a synthetic ``_normals.npz`` (array ``normals``) as float32 [H, W, 3]."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing file {path}")
+    path = existing_file(path, f"missing file {Path(path)}",
+                         f"an .npz holding {NORMALS_KEY!r}")
     try:
         with np.load(path, allow_pickle=False) as archive:
             normals = archive[NORMALS_KEY]

@@ -10,7 +10,9 @@ the configs back from the parsed flags. Each config is written to the ``run.json
 made.
 
 ``validate()`` checks a config completely (layer syntax, seeds, probes, split, device, dtype,
-sizes, conditions) before any model loads or any state is read.
+sizes, conditions) before any model loads or any state is read; it starts with
+``affprobe.config.check_numbers``: every number finite and inside the interval its field
+declares (``--mlp-lr`` in (0, 10], ``--linear-tol`` > 0, seeds >= 0, ...), named by its flag.
 
 Example:
     >>> SweepConfig(probes=("linear", "mlp")).mlp.hidden
@@ -21,6 +23,10 @@ Example:
     ValueError: bad layer spec '10-20'; expected all, last, a list (0,15,28) or a range (10:20)
     >>> parse_layers("10:12", num_states=29)
     [10, 11, 12]
+    >>> SweepConfig(linear=LinearSettings(C=float("nan"))).validate()
+    Traceback (most recent call last):
+    ...
+    ValueError: --linear-c: expected a finite number, got nan
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import nested, option
+from affprobe.config import check_numbers, nested, option
 from affprobe.device import check_device
 from probing.extract.config import ExtractConfig  # nested below; users import it from here
 from probing.flags import DEVICE_METAVAR, MODEL_METAVAR, argument_type, parse_device
@@ -118,7 +124,8 @@ class SweepConfig:
     layers: str = option("all", metavar="SPEC", help=LAYER_SPEC_HELP)
     probes: tuple[str, ...] = option(("linear",), metavar="LIST", help="linear and/or mlp")
     seeds: tuple[int, ...] = option(
-        (41, 42, 43), metavar="LIST", help="one split and MLP initialisation per seed"
+        (41, 42, 43), metavar="LIST", help="one split and MLP initialisation per seed",
+        interval="[0, inf)",
     )
     split: str = option(
         "phrase", choices=SPLIT_KINDS,
@@ -128,7 +135,8 @@ class SweepConfig:
         None, metavar="SPEC", help="layers for the MLP only, e.g. last (default: --layers)"
     )
     permutations: int = option(
-        1000, metavar="N", help="paired permutations for Delta's p-value (0 skips)"
+        1000, metavar="N", help="paired permutations for Delta's p-value (0 skips)",
+        interval="[0, inf)",
     )
     bootstrap: int = option(
         1000, metavar="N", help="paired bootstrap resamples for Delta's 95% interval (0 skips)"
@@ -142,7 +150,7 @@ class SweepConfig:
     threads: int | None = option(
         None, metavar="N",
         help="torch CPU threads while fitting (default: one on CPU for hidden size < 512 or "
-        "with 2 cores or fewer, else torch's)",
+        "with 2 cores or fewer, else torch's)", interval="[1, inf)",
     )
     allow_mixed: bool = option(False, help=MIXED_HELP)
     linear: LinearSettings = nested(LinearSettings)
@@ -158,6 +166,7 @@ class SweepConfig:
 
     def validate(self) -> SweepConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
         check_layer_spec(self.layers)
         if self.mlp_layers is not None:
             check_layer_spec(self.mlp_layers)
@@ -170,10 +179,8 @@ class SweepConfig:
             )
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {list(self.seeds)}")
-        at_least("permutations", self.permutations, 0)
         at_least("bootstrap", self.bootstrap, 0)
         check_device(self.device)
-        at_least("threads", self.threads, 1)
         self.linear.validate()
         self.mlp.validate()
         return self
@@ -266,6 +273,7 @@ class RunConfig:
 
     def validate(self) -> RunConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
         if not self.out:
             raise ValueError("no output folder given (out)")
         if self.control is not None and self.control == self.model:
@@ -318,7 +326,8 @@ class RouterConfig:
                         "phrasings (the test phrasings stay unseen)")
     probe: str = option("linear", choices=PROBES, help="the router's probe")
     seed: int = option(42, metavar="SEED",
-                       help="the phrase split it is fitted and scored on (and the MLP's init)")
+                       help="the phrase split it is fitted and scored on (and the MLP's init)",
+                       interval="[0, inf)")
     validation_phrasings: int = option(
         2, metavar="N",
         help="with --layer best: training phrasings of each pair held out for validation",
@@ -326,6 +335,7 @@ class RouterConfig:
     validation_seeds: tuple[int, ...] = option(
         (1, 2, 3), metavar="LIST",
         help="with --layer best: one draw of the validation phrasings per seed",
+        interval="[0, inf)",
     )
     device: str = option("cpu", parse=parse_device, metavar=DEVICE_METAVAR,
                          help="where the probe is fitted")
@@ -343,6 +353,7 @@ class RouterConfig:
 
     def validate(self) -> RouterConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
         check_router_layer(self.layer)
         check_probe(self.probe)
         at_least("validation_phrasings", self.validation_phrasings, 1)

@@ -41,7 +41,6 @@ from probing.probes.mlp import fit_mlp_stack
 from probing.probes.standardize import NonFiniteStates
 from probing.results import (
     DELTA_CONDITIONS,
-    RESULT_COLUMNS,
     SweepResult,
     as_written,
     delta_frame,
@@ -57,6 +56,7 @@ from probing.stats import (
     majority_chance,
 )
 from probing.store import SAMPLE_SET_KEYS, Store, memmap_states, open_store
+from probing.sweep_tables import RESULT_COLUMNS
 from prompts.splits import SPLIT_KINDS, split_samples
 
 
@@ -279,12 +279,15 @@ def _swept(plan: Plan) -> list[dict]:
 
 
 def _store_record(store: Store) -> dict[str, Any]:
-    """What the sweep's ``run.json`` records of a store: where, its conditions, sample set and
-    layers, and how it was extracted (``extraction``: :mod:`probing.comparability`)."""
+    """What the sweep's ``run.json`` records of a store: where, its manifest's digest (which
+    covers every file's SHA-256; None for a store written without digests), its conditions,
+    sample set and layers, and how it was extracted (``extraction``:
+    :mod:`probing.comparability`)."""
     extraction = extraction_settings(store.manifest)
     return {
         "model": store.model,
         "path": str(store.path),
+        "record_sha256": store.digest,
         "conditions": store.conditions,
         **{k: store.manifest.get(k) for k in (*SAMPLE_SET_KEYS, "num_layers", "pooling")},
         "image_transform": extraction["image_transform"],

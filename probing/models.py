@@ -30,13 +30,13 @@ from affprobe.checkpoints import CheckpointNotFoundError, resolve_checkpoint
 from affprobe.device import check_dtype, resolve_device
 from affprobe.errors import CorruptFileError
 from affprobe.io import read_json, sha256_json
+from affprobe.weights import weight_files as affprobe_weight_files
 from probing.families import AUTO_CLASSES, ENGINES, VISION_KINDS, model_kind
 from probing.tiny_model import ensure_tiny_model
 
 #: The ``source`` prefix of a registry model shipped in a Python package (its folder is
 #: ``<package>.get_model_path()``).
 PACKAGE_SOURCE = "package:"
-_PICKLED_SUFFIXES = (".bin", ".pt", ".pth")
 _PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
 _TOKENIZER_FILES = ("tokenizer_config.json", "tokenizer.json")
 _VOLATILE_CONFIG_KEYS = ("transformers_version", "_name_or_path", "_commit_hash")
@@ -291,20 +291,7 @@ def check_safetensors(file: str | os.PathLike[str]) -> None:
 
 def weight_files(path: str | os.PathLike[str], allow_pickle: bool = False) -> list[Path]:
     """The weight files of a checkpoint folder: safetensors, or pickled ones if allowed."""
-    path = Path(path)
-    safetensors = sorted(path.glob("*.safetensors"))
-    if safetensors:
-        return safetensors
-    pickled = sorted(p for p in path.iterdir() if p.suffix in _PICKLED_SUFFIXES)
-    if pickled and not allow_pickle:
-        raise ValueError(
-            f"{path} holds only pickled weights ({', '.join(p.name for p in pickled)}), which can "
-            "run arbitrary code when loaded; pass --allow-pickle (allow_pickle=True) if you trust "
-            "it"
-        )
-    if not pickled:
-        raise FileNotFoundError(f"{path}: no weight files (*.safetensors) found")
-    return pickled
+    return affprobe_weight_files(path, allow_pickle)  # the one rule, affprobe.weights
 
 
 def weights_fingerprint(files: list[Path], window: int = 1 << 20, windows: int = 16) -> str:

@@ -12,17 +12,22 @@ A sweep folder holds:
                  n_permutations, seed_<s>...``: Delta = acc(full) - acc(instruction_only) per
                  seed, a paired bootstrap 95% interval over test items and a paired permutation
                  p-value (:mod:`probing.stats`).
-``run.json``     ``kind: "probe sweep"``, the config, the stores (model, path, hashes), what was
-                 swept (``swept``: model, condition, probe and layers), class ids, split sizes,
-                 the iterations each fit ran (L-BFGS steps or MLP epochs, mean and max), and the
-                 size and SHA-256 of each CSV (``tables``), written last.
+``run.json``     ``kind: "probe sweep"``, the config, the stores (model, path, hashes, the
+                 manifest's digest ``record_sha256``), what was swept (``swept``: model,
+                 condition, probe and layers), class ids, split sizes, the iterations each fit
+                 ran (L-BFGS steps or MLP epochs, mean and max), the size and SHA-256 of each
+                 CSV (``tables``), written last, and its digest of itself (``record_sha256``,
+                 :mod:`probing.record_checks`).
 
 Numbers are written as ``%.8g``, so the same stores, config and seeds give byte-identical CSVs.
 A :class:`SweepResult` holds the tables exactly as written (and as :func:`load_sweep` reads
 them back), so a report made from the one equals a report made from the other.
 :func:`load_sweep` refuses a folder whose CSVs differ from the sizes and digests its ``run.json``
-records (truncated, damaged, altered, or from an unfinished sweep), and :func:`check_complete`
-a result missing rows of anything its run record says was swept.
+records (truncated, damaged, altered, or from an unfinished sweep), whose tables hold values no
+sweep writes (:mod:`probing.sweep_tables`: NaN, out of range, repeated rows, a summary that is
+not its results'), or whose ``run.json`` was edited (its seal); :func:`check_complete` refuses a
+result missing rows of anything its run record says was swept, or holding rows of anything it
+does not.
 
 Example:
     >>> again = load_sweep(sweep_result.out)
@@ -45,17 +50,22 @@ import pandas as pd
 from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
 from affprobe.kinds import PROBE_SWEEP
+from affprobe.records import require
 from affprobe.runfolder import RUN_FILE
+from probing.record_checks import check_seal, check_types, seal
 from probing.stats import mean_std, paired_bootstrap_ci, paired_permutation_pvalue
 from probing.store import SAMPLE_SET_KEYS, check_record, data_record
+from probing.sweep_tables import CONTROL_METRICS, METRICS, check_tables
 
-RESULT_COLUMNS: tuple[str, ...] = (
-    "model", "condition", "layer", "probe", "seed", "metric", "value"
-)
 DELTA_CONDITIONS: tuple[str, str] = ("full", "instruction_only")
 TABLES: tuple[str, ...] = ("results", "summary", "delta")
 #: What a sweep's run record must hold for a report: key -> type.
 _RECORD = {"config": dict, "stores": list, "swept": list, "tables": dict}
+#: The JSON types of the entries a report reads, in the config, each store and each swept item.
+_CONFIG_TYPES = {"split": str, "seeds": list, "probes": list, "bootstrap": int,
+                 "permutations": int, "layers": str, "control_task": bool}
+_STORE_TYPES = {"model": str, "path": str, "conditions": list, "pooling": (str, type(None))}
+_SWEPT_TYPES = {"model": str, "condition": str, "probe": str, "layers": list}
 
 
 @dataclass
@@ -159,7 +169,7 @@ def as_written(
     """The result of a sweep's tables as their CSVs hold them, written into ``out`` if given
     (the CSVs, then ``run.json`` with their sizes and digests)."""
     data = {f"{name}.csv": csv_text(tables[name]).encode("utf-8") for name in TABLES}
-    run = {**run, "tables": {file: data_record(payload) for file, payload in data.items()}}
+    run = seal({**run, "tables": {file: data_record(payload) for file, payload in data.items()}})
     folder = None
     if out is not None:
         folder = Path(out)
@@ -167,8 +177,14 @@ def as_written(
             with atomic_path(folder / file) as tmp:
                 tmp.write_bytes(payload)
         write_json(folder / RUN_FILE, run)
-    frames = {name: pd.read_csv(io.BytesIO(data[f"{name}.csv"])) for name in TABLES}
+    frames = {name: read_table(data[f"{name}.csv"]) for name in TABLES}
     return SweepResult(**frames, runs=[run], folders=[folder])
+
+
+def read_table(data: bytes) -> pd.DataFrame:
+    """A table from its CSV bytes: an empty cell is a missing number, any other text (a model
+    named ``nan`` or ``NA``) is kept as written."""
+    return pd.read_csv(io.BytesIO(data), keep_default_na=False, na_values=[""])
 
 
 def _rerun(folder: Path) -> str:
@@ -190,16 +206,34 @@ def _check_run_record(run: Any, file: Path) -> None:
         if not isinstance(run.get(key), kind):
             raise CorruptFileError(f"{file}: {key!r} is missing or not a JSON {kind.__name__}; "
                                    f"{_rerun(folder)}")
-    needs = {"config": ("split", "seeds", "probes"), "stores": ("model", "path"),
+    needs = {"config": ("split", "seeds", "probes", "bootstrap", "permutations"),
+             "stores": ("model", "path"),
              "swept": ("model", "condition", "probe", "layers")}
+    types = {"config": _CONFIG_TYPES, "stores": _STORE_TYPES, "swept": _SWEPT_TYPES}
     for key, fields in needs.items():
         items = [run[key]] if key == "config" else run[key]
         for i, item in enumerate(items):
             lacking = [f for f in fields if not isinstance(item, dict) or f not in item]
+            where = key if key == "config" else f"{key}[{i}]"
             if lacking:
-                where = key if key == "config" else f"{key}[{i}]"
                 raise CorruptFileError(f"{file}: {where} lacks {', '.join(map(repr, lacking))}; "
                                        f"{_rerun(folder)}")
+            at = (key,) if key == "config" else (key, i)
+            check_types(run, types[key], file, fix=_rerun(folder), at=at)
+    _check_numbers(run, file, _rerun(folder))
+
+
+def _check_numbers(run: dict[str, Any], file: Path, fix: str) -> None:
+    """The seeds, layers and resample counts of a run record are whole numbers >= 0."""
+    fields: list[tuple] = [("config", "seeds")]
+    fields += [("swept", i, "layers") for i in range(len(run["swept"]))]
+    for key in fields:
+        require(run, key, list, file, fix=fix, each=int, interval="[0, inf)")
+    for key in ("bootstrap", "permutations"):
+        require(run, ("config", key), int, file, fix=fix, interval="[0, inf)")
+    if not run["config"]["seeds"]:
+        raise CorruptFileError(f"{file}: field config.seeds is empty; expected the seeds the "
+                               f"sweep ran; {fix}")
 
 
 def _read_folder(folder: Path) -> SweepResult:
@@ -215,16 +249,26 @@ def _read_folder(folder: Path) -> SweepResult:
         if not file.exists():
             raise FileNotFoundError(f"{file} is missing; {_rerun(folder)}")
         data = file.read_bytes()
-        expected = run["tables"].get(file.name, {})
+        expected = run["tables"].get(file.name)
+        if not isinstance(expected, dict):
+            raise CorruptFileError(f"{run_file}: 'tables' has no size and SHA-256 of "
+                                   f"{file.name}; {_rerun(folder)}")
         check_record(file, data_record(data), expected, run_file, _rerun(folder))
-        frames[name] = pd.read_csv(io.BytesIO(data))
-    return SweepResult(**frames, runs=[run], folders=[folder])
+        frames[name] = read_table(data)
+    check_tables(frames, run, folder, _rerun(folder))
+    result = SweepResult(**frames, runs=[run], folders=[folder])
+    check_complete(result)
+    # last: a specific fault found above names its file and line, the seal whatever is left
+    check_seal(run, run_file, fix=_rerun(folder))
+    return result
 
 
 def check_complete(result: SweepResult) -> None:
-    """Refuse a result missing rows of what its run records say was swept: every (model,
-    condition, probe, layer) needs each seed's accuracy in ``results``, its ``summary`` row, and
-    (when ``full`` and ``instruction_only`` were both swept) its ``delta`` row."""
+    """Refuse a result whose rows are not exactly what its run records say was swept: every
+    (model, condition, probe, layer) needs each seed's accuracy in ``results``, its ``summary``
+    row, and (when ``full`` and ``instruction_only`` were both swept) its ``delta`` row; every
+    metric a sweep writes (:data:`~probing.sweep_tables.METRICS`, and the control task's) for
+    each; and no table may hold a row of anything that was not swept."""
 
     def keys(frame: pd.DataFrame, columns: Sequence[str], accuracy: bool = True) -> set[tuple]:
         if accuracy:
@@ -237,32 +281,84 @@ def check_complete(result: SweepResult) -> None:
         "summary": keys(result.summary, ("model", "condition", "probe", "layer")),
         "delta": keys(result.delta, ("model", "probe", "layer"), accuracy=False),
     }
-    for run, folder in zip(result.runs, result.folders, strict=True):
-        swept = run.get("swept")
-        if swept is None:
-            continue
-        seeds = run["config"]["seeds"]
-        want: dict[str, set[tuple]] = {name: set() for name in TABLES}
-        conditions: dict[tuple[str, str], set[str]] = {}
-        for entry in swept:
-            model, condition, probe = (str(entry[k]) for k in ("model", "condition", "probe"))
-            conditions.setdefault((model, probe), set()).add(condition)
-            for layer in map(str, entry["layers"]):
-                want["summary"].add((model, condition, probe, layer))
-                want["results"] |= {(model, condition, probe, layer, str(s)) for s in seeds}
-        for entry in swept:
-            model, probe = str(entry["model"]), str(entry["probe"])
-            if set(DELTA_CONDITIONS) <= conditions[(model, probe)]:
-                want["delta"] |= {(model, probe, str(layer)) for layer in entry["layers"]}
+    wanted: dict[str, set[tuple]] = {name: set() for name in TABLES}
+    runs = [(run, folder) for run, folder in zip(result.runs, result.folders, strict=True)
+            if run.get("swept") is not None]
+    for run, folder in runs:
+        want = _wanted_rows(run)
         for name in TABLES:
+            wanted[name] |= want[name]
             missing = sorted(want[name] - have[name])
             if missing:
-                where = f"{_where(folder)}/{name}.csv" if folder else f"the {name} table"
                 raise CorruptFileError(
-                    f"{where} lacks {len(missing)} of the rows its sweep ran (first: "
-                    f"{', '.join(missing[0])}); "
-                    + (_rerun(folder) if folder else "run the sweep again")
+                    f"{_table_where(folder, name)} lacks {len(missing)} of the rows its sweep "
+                    f"ran (first: {', '.join(missing[0])}); {_fix_for(folder)}"
                 )
+    if len(runs) < len(result.runs):
+        return
+    every = {  # not only the accuracies
+        "results": keys(result.results, ("model", "condition", "probe", "layer", "seed"), False),
+        "summary": keys(result.summary, ("model", "condition", "probe", "layer"), False),
+        "delta": have["delta"],
+    }
+    for name in TABLES:
+        extra = sorted(every[name] - wanted[name])
+        if extra:
+            raise CorruptFileError(
+                f"{_table_where(result.out, name)} holds {len(extra)} row(s) of what its sweep "
+                f"did not run (first: {', '.join(extra[0])}); {_fix_for(result.out)}"
+            )
+    for run, folder in runs:
+        _check_metrics(result, run, folder)
+
+
+def _wanted_rows(run: dict[str, Any]) -> dict[str, set[tuple]]:
+    """The rows a sweep's run record says it ran: ``(model, condition, probe, layer, seed)`` of
+    ``results``' accuracies, ``(model, condition, probe, layer)`` of ``summary``, ``(model,
+    probe, layer)`` of ``delta``."""
+    seeds = run["config"]["seeds"]
+    want: dict[str, set[tuple]] = {name: set() for name in TABLES}
+    conditions: dict[tuple[str, str], set[str]] = {}
+    for entry in run["swept"]:
+        model, condition, probe = (str(entry[k]) for k in ("model", "condition", "probe"))
+        conditions.setdefault((model, probe), set()).add(condition)
+        for layer in map(str, entry["layers"]):
+            want["summary"].add((model, condition, probe, layer))
+            want["results"] |= {(model, condition, probe, layer, str(s)) for s in seeds}
+    for entry in run["swept"]:
+        model, probe = str(entry["model"]), str(entry["probe"])
+        if set(DELTA_CONDITIONS) <= conditions[(model, probe)]:
+            want["delta"] |= {(model, probe, str(layer)) for layer in entry["layers"]}
+    return want
+
+
+def _check_metrics(result: SweepResult, run: dict[str, Any], folder: Path | None) -> None:
+    """Every metric of every swept (model, condition, probe, layer, seed) is in ``results``,
+    and its summary in ``summary``."""
+    metrics = METRICS + (CONTROL_METRICS if run["config"].get("control_task") else ())
+    swept = {str(entry["model"]) for entry in run["swept"]}
+    for name, columns in (("results", ("model", "condition", "probe", "layer", "seed")),
+                          ("summary", ("model", "condition", "probe", "layer"))):
+        frame = getattr(result, name)
+        frame = frame[frame["model"].astype(str).isin(swept)]
+        rows = frame.loc[:, [*columns, "metric"]].astype(str).itertuples(index=False, name=None)
+        found: dict[tuple, set[str]] = {}
+        for *key, metric in rows:
+            found.setdefault(tuple(key), set()).add(metric)
+        for key, present in found.items():
+            lacking = [m for m in metrics if m not in present]
+            if lacking:
+                raise CorruptFileError(
+                    f"{_table_where(folder, name)} has no {lacking[0]} row for "
+                    f"{', '.join(key)}; {_fix_for(folder)}")
+
+
+def _table_where(folder: Path | None, name: str) -> str:
+    return f"{_where(folder)}/{name}.csv" if folder else f"the {name} table"
+
+
+def _fix_for(folder: Path | None) -> str:
+    return _rerun(folder) if folder else "run the sweep again"
 
 
 def _where(folder: Path | None) -> str:

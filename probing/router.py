@@ -12,13 +12,17 @@ test phrasings it is scored on played no part in the choice:
                          fingerprint (from the store's manifest), the probe and its settings,
                          the phrase-split accuracy and its seed, the split's sizes, the store,
                          how the layer was chosen (``layer_choice``, with its one-line
-                         ``summary``), and the size and SHA-256 of the weights;
+                         ``summary``), the size and SHA-256 of the weights, and its digest
+                         of itself (``record_sha256``, :mod:`probing.record_checks`);
 ``weights.safetensors``  ``mean`` and ``scale`` (the standardisation), then ``coef`` ``[K, d]``
                          and ``intercept`` ``[K]`` (linear) or ``w1`` ``[d, H]``, ``b1``, ``w2``
                          ``[H, K]``, ``b2`` (MLP);
 ``run.json``             kind ``probe router``, the :class:`~probing.config.RouterConfig`.
 
-:func:`load_router` reads it back (checking the weights against their recorded digest);
+:func:`load_router` reads it back, checked whole: every entry of its JSON type, its seal (an
+edited class list, layer or pooling is refused), the weights against their recorded size and
+SHA-256, and the tensors those ``router.json`` lists (names and shapes), floating-point and
+finite, with a positive ``scale``;
 :meth:`Router.check_model` refuses a VLA other than the store's, by its fingerprints; and
 :func:`query_states` (:mod:`probing.extract.query`) computes a query's state at the router's
 layer with an early exit, so a router answers a query without the layers after its own.
@@ -49,6 +53,7 @@ from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.errors import AffprobeError, CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
 from affprobe.kinds import PROBE_ROUTER
+from affprobe.records import require
 from affprobe.runfolder import folder_kind, mark_folder, output_folder
 from affprobe.taxonomy import ID_TO_AFFORDANCE
 from affprobe.weights import load_safetensors
@@ -58,6 +63,7 @@ from probing.layer_choice import choice_summary, choose_layer, validation_masks
 from probing.layer_sweep import make_splits
 from probing.probes.linear import fit_linear_stack
 from probing.probes.mlp import fit_mlp_stack
+from probing.record_checks import SEAL_KEY, check_seal, check_types, seal
 from probing.store import Store, check_record, file_record, memmap_states, open_store
 from probing.transforms import canonical_name
 from probing.vocab import POOLS, PROBES
@@ -75,6 +81,13 @@ PROBE_TENSORS: dict[str, tuple[str, ...]] = {
 }
 #: The manifest entries a store needs for a router.
 STORE_KEYS: tuple[str, ...] = ("model", "config_hash", "weights_fingerprint", "pooling")
+#: The JSON type of each entry of ``router.json`` that :func:`load_router` reads.
+RECORD_TYPES: dict[str, type | tuple[type, ...]] = {
+    "format": int, "classes": list, "class_ids": list, "layer": int, "pooling": str,
+    "image_transform": str, "model": str, "config_hash": str, "weights_fingerprint": str,
+    "probe": str, "accuracy": float, "seed": int, "settings": dict, "tensors": dict,
+    "files": dict, "hidden_size": int, "standardised": bool,
+}
 _REFIT = "fit it again with probe router"
 
 
@@ -172,6 +185,23 @@ class Router:
             if tensors[name].shape != shape:
                 raise ValueError(f"{where}: {name} has shape {tensors[name].shape}; expected "
                                  f"{shape} for {K} classes and {d} features")
+        self._check_values({name: tensors[name] for name in shapes})
+
+    def _check_values(self, tensors: Mapping[str, np.ndarray]) -> None:
+        """Floating-point, finite weights and a positive scale: anything else would give NaN or
+        meaningless probabilities."""
+        where = f"{self.path / WEIGHTS_FILE}" if self.path else "router"
+        fix = f"; {_REFIT}" if self.path else ""
+        for name, tensor in tensors.items():
+            if not np.issubdtype(tensor.dtype, np.floating):
+                raise ValueError(f"{where}: {name} has dtype {tensor.dtype}; expected "
+                                 f"floating-point weights{fix}")
+            if not np.isfinite(tensor).all():
+                raise ValueError(f"{where}: {name} holds NaN or infinite values{fix}")
+        if self.scale is not None and not (self.scale > 0).all():
+            bad = float(self.scale[~(self.scale > 0)][0])
+            raise ValueError(f"{where}: scale holds {bad:g}; expected every entry > 0 (the "
+                             f"standardisation divides by it){fix}")
 
     @property
     def hidden_size(self) -> int:
@@ -259,7 +289,7 @@ def _write(router: Router, folder: Path) -> Path:
     with atomic_path(folder / WEIGHTS_FILE) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in router.tensors().items()}, str(tmp))
     record = {**router.record(), "files": {WEIGHTS_FILE: file_record(folder / WEIGHTS_FILE)}}
-    write_json(folder / ROUTER_FILE, record)
+    write_json(folder / ROUTER_FILE, seal(record))
     router.path = folder
     return folder
 
@@ -273,8 +303,9 @@ def save_router(router: Router, out: str | os.PathLike[str]) -> Path:
 
 
 def load_router(folder: str | os.PathLike[str]) -> Router:
-    """Read a router folder; its weights must match the size and SHA-256 ``router.json``
-    records. Errors name the file and what to do."""
+    """Read a router folder, checked whole (:func:`read_record`, then the weights against the
+    size and SHA-256 ``router.json`` records, the tensors it lists and their values). Errors
+    name the file and what to do."""
     folder = Path(folder)
     file = folder / ROUTER_FILE
     if not file.is_file():
@@ -282,19 +313,19 @@ def load_router(folder: str | os.PathLike[str]) -> Router:
         made = f" (it was made by `{kind}`)" if kind and kind != PROBE_ROUTER else ""
         raise FileNotFoundError(f"{file} is missing: {folder} is not a router folder{made}; "
                                 "make one with probe router")
-    record = read_json(file, fix=_REFIT)
-    names = [f.name for f in dataclasses.fields(Router)
-             if f.name not in ("weights", "mean", "scale", "details", "path")]
-    missing = [k for k in (*names, "files") if not isinstance(record, dict) or k not in record]
-    if missing:
-        raise CorruptFileError(f"{file}: missing {missing}; {_REFIT}")
+    record = read_record(file)
     weights = folder / WEIGHTS_FILE
-    expected = record["files"].get(WEIGHTS_FILE, {})
     if not weights.is_file():
         raise FileNotFoundError(f"{weights} is missing; {_REFIT}")
-    check_record(weights, file_record(weights), expected, file, _REFIT)
+    check_record(weights, file_record(weights), record["files"][WEIGHTS_FILE], file, _REFIT)
     tensors = load_safetensors(weights, fix=_REFIT, framework="numpy")
-    known = {*names, "format", "hidden_size", "standardised", "tensors", "files"}
+    listed = {k: tuple(v) for k, v in record["tensors"].items()}
+    found = {k: tuple(v.shape) for k, v in tensors.items()}
+    if found != listed:
+        raise CorruptFileError(f"{weights} holds the tensors {found}; {file} lists {listed}; "
+                               f"{_REFIT}")
+    names = _field_names()
+    known = {*names, "format", "hidden_size", "standardised", "tensors", "files", SEAL_KEY}
     return Router(
         **{k: record[k] for k in names},
         weights={k: v for k, v in tensors.items() if k not in ("mean", "scale")},
@@ -303,6 +334,29 @@ def load_router(folder: str | os.PathLike[str]) -> Router:
         details={k: v for k, v in record.items() if k not in known},
         path=folder,
     )
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(Router)
+            if f.name not in ("weights", "mean", "scale", "details", "path")]
+
+
+def read_record(file: Path) -> dict[str, Any]:
+    """``router.json`` checked whole: every entry :func:`load_router` reads present and of its
+    JSON type (:data:`RECORD_TYPES`), the class names and ids strings and whole numbers, the
+    weights' file record, and its seal (``record_sha256``): an edited class list, layer or
+    pooling is refused. ``CorruptFileError`` names the file and the entry."""
+    record = read_json(file, fix=_REFIT)
+    check_types(record, RECORD_TYPES, file, fix=_REFIT,
+                required=(*_field_names(), "tensors", "files"),
+                each={"classes": str, "class_ids": int, "tensors": list})
+    for name in record["tensors"]:
+        require(record, ("tensors", name), list, file, fix=_REFIT, each=int,
+                interval="[0, inf)")
+    check_types(record, {WEIGHTS_FILE: dict}, file, fix=_REFIT, required=(WEIGHTS_FILE,),
+                at=("files",))
+    check_seal(record, file, fix=_REFIT)
+    return record
 
 
 # --- Fitting ------------------------------------------------------------------------------
@@ -351,13 +405,13 @@ def fit_router(
     :func:`~probing.layer_choice.choose_layer` picks on validation phrasings for ``best``) and
     write it to ``out`` (new, empty, or a ``probe router`` folder); returns the fitted router.
 
-    The store's files are verified (sizes and SHA-256) before anything is fitted.
+    The store's files are verified (sizes and SHA-256) before anything is fitted, and the
+    folder's records (``run.json``, the weights, ``router.json``) are written only once the
+    router is fitted and scored: a failure leaves a router folder as it was.
     """
     config = (config or RouterConfig()).validate()
     fit = _plan_fit(store if isinstance(store, Store) else open_store(store), config)
     with output_folder(out, PROBE_ROUTER) as folder:
-        mark_folder(folder, PROBE_ROUTER, asdict(config), store=str(fit.store.path),
-                    layer=config.layer)
         fit.store.verify(["full"])
         with torch_threads(default_threads(resolve_device(config.device),
                                            int(fit.entries["hidden_size"]), few_cores=True)):
@@ -366,6 +420,8 @@ def fit_router(
             X = _layer_states(fit)
             router = _fit_probe(fit, X)
         _score(router, fit, X)
+        mark_folder(folder, PROBE_ROUTER, asdict(config), store=str(fit.store.path),
+                    layer=config.layer)
         _write(router, folder)
         return router
 
@@ -460,7 +516,8 @@ def _score(router: Router, fit: _RouterFit, X: np.ndarray) -> None:
         "condition": "full",
         "split": {"kind": "phrase", "seed": config.seed, "n_train": int(fit.train[0].sum()),
                   "n_test": int(test[0].sum())},
-        "store": {"path": str(store.path.resolve()), "num_layers": fit.num_states,
+        "store": {"path": str(store.path.resolve()), "record_sha256": store.digest,
+                  "num_layers": fit.num_states,
                   **{k: store.manifest.get(k) for k in ("prompt_set_hash", "image_set_hash")}},
         "layer_choice": choice,
     }

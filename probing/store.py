@@ -9,7 +9,11 @@ package.
 ``probe extract`` writes stores without holding a condition's tensor in memory: chunk files are
 memory-mapped (:func:`memmap_states`) and streamed into the final files (:func:`write_states`),
 whose size and SHA-256 are computed while they are written and recorded in the manifest
-(``files``). :meth:`Store.verify` checks them before a sweep reads the states.
+(``files``). :meth:`Store.verify` checks them before a sweep reads the states. The manifest
+carries its own digest (``record_sha256``, :mod:`probing.record_checks`) and is checked as a whole
+when the store opens (:func:`check_manifest`): the JSON type of every entry, the seal, a
+``files`` entry for exactly the index and each condition's file, and the folder's states files
+exactly those of its conditions.
 
 Example:
     >>> store = open_store(tiny_store.path)
@@ -25,7 +29,7 @@ import hashlib
 import json
 import os
 import struct
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +39,8 @@ import pandas as pd
 
 from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
-from probing.samples import check_condition
+from probing.record_checks import SEAL_KEY, check_seal, check_types, seal
+from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition
 
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
@@ -56,8 +61,24 @@ STATES_KEY = "states"
 FILES_KEY = "files"
 INDEX_FILE = "index.csv"
 MANIFEST_FILE = "manifest.json"
+#: Manifest entries its seal (``record_sha256``) leaves out: the time the store was completed,
+#: so two extractions of the same states carry the same seal.
+UNSEALED_KEYS: tuple[str, ...] = ("created",)
+#: The JSON type of every manifest entry the toolkit reads (each may be absent but ``model`` and
+#: ``conditions``; ``float`` accepts integers).
+MANIFEST_TYPES: dict[str, type | tuple[type, ...]] = {
+    "model": str, "conditions": list, FILES_KEY: dict, SEAL_KEY: str, "created": str,
+    "model_path": str, "processor_path": str, "config_hash": str, "weights_fingerprint": str,
+    "versions": dict, "prompt_set_hash": str, "image_set_hash": str, "pooling": str,
+    "layer_convention": str, "num_layers": int, "hidden_size": int, "dtype": str,
+    "model_dtype": str, "num_samples": int, "instruction_transform": str,
+    "image_transform": (dict, str), "mismatch": dict, "engine": str, "prompt_format": str,
+    "templates": dict,
+}
 _BLOCK = 1 << 20
 _REEXTRACT = "run the same `probe extract` again with --no-resume to re-extract the store"
+_REMAKE = "delete the store folder and run the same `probe extract` again"
+_HEX = frozenset("0123456789abcdef")
 
 
 class Digest:
@@ -116,6 +137,79 @@ def check_record(path: Path, actual: Mapping[str, Any], expected: Mapping[str, A
         )
 
 
+def seal_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """``manifest`` with its digest of itself (``record_sha256``, all but :data:`UNSEALED_KEYS`)."""
+    return seal(manifest, exclude=UNSEALED_KEYS)
+
+
+def owned_files(conditions: Iterable[str]) -> list[str]:
+    """The files a store's manifest describes: ``index.csv`` and each condition's states."""
+    return [INDEX_FILE, *(f"{c}.safetensors" for c in conditions)]
+
+
+def check_manifest(manifest: Any, file: Path) -> dict[str, Any]:
+    """``manifest`` (read from ``file``) checked as a whole; returns it.
+
+    Every entry the toolkit reads has its JSON type; ``conditions`` lists known conditions
+    once each. A manifest recording digests (``files`` or ``record_sha256``: every store that
+    ``probe extract`` or :func:`save_store` writes) must record both, its seal must match its
+    entries, and ``files`` must hold a size and SHA-256 for exactly :func:`owned_files`. A
+    manifest recording neither (a store written by another tool) gets no digest checks.
+    Raises ``CorruptFileError`` naming the file and the entry.
+    """
+    check_types(manifest, MANIFEST_TYPES, file, fix=_REMAKE, required=("model", "conditions"),
+                each={"conditions": str})
+    conditions = manifest["conditions"]
+    known = CONDITIONS + OPTIONAL_CONDITIONS
+    for i, condition in enumerate(conditions):
+        if condition not in known or conditions.index(condition) != i:
+            raise CorruptFileError(f"{file}: conditions[{i}] is {condition!r}; expected each of "
+                                   f"{', '.join(known)} at most once; {_REMAKE}")
+    if FILES_KEY not in manifest and SEAL_KEY not in manifest:
+        return manifest
+    check_seal(manifest, file, fix=_REMAKE, exclude=UNSEALED_KEYS)
+    if FILES_KEY not in manifest:
+        raise CorruptFileError(f"{file}: records no {FILES_KEY!r} (the size and SHA-256 of each "
+                               f"file); {_REMAKE}")
+    files, owned = manifest[FILES_KEY], owned_files(conditions)
+    for name in owned:
+        if name not in files:
+            raise CorruptFileError(f"{file}: {FILES_KEY!r} has no entry for {name}; {_REMAKE}")
+    for name, record in files.items():
+        if name not in owned:
+            raise CorruptFileError(f"{file}: {FILES_KEY!r} lists {name}, which is neither "
+                                   f"{INDEX_FILE} nor the file of a condition it lists "
+                                   f"({', '.join(conditions)}); {_REMAKE}")
+        check_types(manifest, {"bytes": int, "sha256": str}, file, fix=_REMAKE,
+                    required=("bytes", "sha256"), at=(FILES_KEY, name))
+        digest = record["sha256"]
+        if record["bytes"] < 0 or len(digest) != 64 or not set(digest) <= _HEX:
+            raise CorruptFileError(f"{file}: {FILES_KEY}[{name!r}] is {record}; expected a size "
+                                   f">= 0 and a hex SHA-256; {_REMAKE}")
+    return manifest
+
+
+def check_listing(path: Path, conditions: Sequence[str]) -> None:
+    """The states files in ``path`` are exactly those of ``conditions``: a listed one missing,
+    or one the manifest does not list, is an error naming it."""
+    manifest = path / MANIFEST_FILE
+    listed = {f"{c}.safetensors": c for c in conditions}
+    for name, condition in listed.items():
+        if not (path / name).is_file():
+            raise CorruptFileError(
+                f"{path / name} is missing: {manifest} lists condition {condition!r}; run the "
+                "same `probe extract` again: it recomputes that condition alone")
+    present = sorted(p.name for p in path.iterdir() if p.name.endswith(".safetensors"))
+    for name in present:
+        if name not in listed:
+            unfinished = (path / ".partial").is_dir()
+            fix = ("an extraction into this store did not finish: run the same `probe extract` "
+                   "again" if unfinished else "remove it, or extract its condition into the "
+                   "store with `probe extract --conditions`")
+            raise CorruptFileError(f"{path / name}: a states file {manifest} does not list (its "
+                                   f"conditions: {', '.join(conditions) or 'none'}); {fix}")
+
+
 @dataclass
 class Store:
     """A store opened for reading. ``states(condition)`` loads one condition's tensor."""
@@ -126,7 +220,14 @@ class Store:
 
     @property
     def conditions(self) -> list[str]:
-        return [c for c in self.manifest["conditions"] if (self.path / f"{c}.safetensors").exists()]
+        """The conditions the manifest lists (:func:`open_store` checked their files exist)."""
+        return list(self.manifest["conditions"])
+
+    @property
+    def digest(self) -> str | None:
+        """The manifest's digest of itself (``record_sha256``), which covers the size and
+        SHA-256 of every file; None for a store written without digests."""
+        return self.manifest.get(SEAL_KEY)
 
     @property
     def model(self) -> str:
@@ -157,14 +258,15 @@ class Store:
     def verify(self, conditions: Iterable[str] | None = None) -> None:
         """Check the index and the states files of ``conditions`` (default: all) against the
         sizes and SHA-256 digests the manifest records; a store whose manifest records none (one
-        written by another tool) gets the structural check of :func:`memmap_states` only.
+        written by another tool, :func:`check_manifest`) gets the structural check of
+        :func:`memmap_states` only.
 
         Raises ``CorruptFileError`` naming the first damaged file and what to do.
         """
-        names = [INDEX_FILE] + [f"{c}.safetensors" for c in (conditions or self.conditions)]
-        records = self.manifest.get(FILES_KEY) or {}
+        names = owned_files(self.conditions if conditions is None else conditions)
+        records = self.manifest.get(FILES_KEY)
         for name in names:
-            if name in records:
+            if records is not None:
                 check_record(self.path / name, file_record(self.path / name), records[name],
                              self.path / MANIFEST_FILE, _fix(name))
             elif name.endswith(".safetensors"):
@@ -172,24 +274,20 @@ class Store:
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
-    """Open a store folder: its manifest and index must be present and readable, and every file
-    the manifest records must have the recorded size (a cheap check; :meth:`Store.verify` also
-    compares the digests)."""
+    """Open a store folder: its manifest and index must be present and readable, the manifest
+    whole (:func:`check_manifest`), the states files exactly those of its conditions
+    (:func:`check_listing`), and every file the manifest records must have the recorded size (a
+    cheap check; :meth:`Store.verify` also compares the digests)."""
     path = Path(path)
     manifest_file, index_file = path / MANIFEST_FILE, path / INDEX_FILE
     for file in (manifest_file, index_file):
         if not file.exists():
             raise FileNotFoundError(f"{file} is missing: {path} is not a complete activation store")
-    manifest = read_json(manifest_file, fix=_REEXTRACT)
-    if not isinstance(manifest, dict) or "model" not in manifest or not isinstance(
-            manifest.get("conditions"), list):
-        raise CorruptFileError(f"{manifest_file}: expected a JSON object naming the model and "
-                               f"its conditions; {_REEXTRACT}")
-    records = manifest.get(FILES_KEY) or {}
-    for name, record in records.items():
-        if (path / name).exists():
-            size = {"bytes": (path / name).stat().st_size}
-            check_record(path / name, size, record, manifest_file, _fix(name))
+    manifest = check_manifest(read_json(manifest_file, fix=_REMAKE), manifest_file)
+    check_listing(path, manifest["conditions"])
+    for name, record in manifest.get(FILES_KEY, {}).items():
+        size = {"bytes": (path / name).stat().st_size}
+        check_record(path / name, size, record, manifest_file, _fix(name))
     try:
         index = pd.read_csv(index_file, keep_default_na=False)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
@@ -210,7 +308,7 @@ def save_store(
     """Write a complete store at once (each file atomically). Used for small or synthetic stores.
 
     ``manifest`` must name at least ``model``; ``conditions`` and ``files`` (sizes and digests)
-    are filled from ``states`` and ``index``.
+    are filled from ``states`` and ``index``, and the manifest is sealed (:func:`seal_manifest`).
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -227,7 +325,7 @@ def save_store(
         files[name] = write_states(path / name, [array], array.shape, array.dtype)
     files[INDEX_FILE] = write_index(path / INDEX_FILE, index.loc[:, list(INDEX_COLUMNS)])
     full_manifest = {"conditions": list(states), **dict(manifest), FILES_KEY: files}
-    write_json(path / MANIFEST_FILE, full_manifest)
+    write_json(path / MANIFEST_FILE, seal_manifest(full_manifest))
     return open_store(path)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -28,10 +29,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="prompt set to check (.jsonl or .csv); default: the shipped set")
     parser.add_argument("--export", type=Path, default=None, metavar="FILE",
                         help="also write the set to FILE (.csv or .jsonl)")
-    parser.add_argument("--max-overlap", type=float, default=MAX_PAIR_OVERLAP,
+    parser.add_argument("--max-overlap", type=_fraction, default=MAX_PAIR_OVERLAP,
                         help="near-duplicate threshold on within-pair token Jaccard overlap "
                         "(default %(default)s)")
     parser.set_defaults(func=run)
+
+
+def _fraction(text: str) -> float:
+    """A finite number in [0, 1] (a Jaccard overlap), else argparse's error naming the text."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text}")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:

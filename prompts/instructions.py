@@ -130,7 +130,11 @@ def load_instructions(path: str | os.PathLike[str] | None = None) -> list[Instru
     path = Path(path) if path is not None else DEFAULT_PATH
     if not path.is_file():
         raise FileNotFoundError(f"{path}: prompt set file not found")
-    instructions = _read_csv(path) if path.suffix.lower() == ".csv" else _read_jsonl(path)
+    try:
+        instructions = _read_csv(path) if path.suffix.lower() == ".csv" else _read_jsonl(path)
+    except UnicodeDecodeError as err:
+        raise PromptSetError([f"{path}: not UTF-8 text ({err.reason} at byte {err.start}); "
+                              "expected a .jsonl or .csv prompt set"]) from None
     if not instructions:
         raise PromptSetError([f"{path}: no instructions in file"])
     return instructions

@@ -1,10 +1,11 @@
 """The frozen DINOv2-with-registers encoder and its four patch-token taps (Sec. 4.1, Eq. 6).
 
 Registry names: ``dinov2-base`` (facebook/dinov2-with-registers-base, ViT-B/14, the paper's),
-``dinov2-small`` (ViT-S/14, the ablation) and ``tiny`` (a random 12-block DINOv2 with registers,
+``dinov2-small`` (ViT-S/14, the ablation), ``tiny`` (a random 12-block DINOv2 with registers,
 hidden size 32, built deterministically into ``cache_dir()/models/dinov2-tiny`` on first use, for
-tests and demos). Anything else is a local folder or a Hugging Face id, resolved offline unless
-``allow_download``.
+tests and demos) and ``tiny-small`` (its ViT-S counterpart for the demo's backbone ablation:
+hidden size 16, one head, into ``cache_dir()/models/dinov2-tiny-small``). Anything else is a
+local folder or a Hugging Face id, resolved offline unless ``allow_download``.
 
 Example:
     >>> backbone = load_backbone("tiny")
@@ -26,7 +27,7 @@ from torch import nn
 
 from affprobe.checkpoints import resolve_checkpoint
 from affprobe.io import cache_dir, read_json
-from affprobe.weights import loading_weights
+from affprobe.weights import loading_weights, weight_files
 from segmentation.config import BACKBONE_BLOCKS, BACKBONE_PATCH_SIZE, BACKBONES, DEFAULT_TAPS
 
 #: ImageNet statistics, as in the DINOv2 image processor.
@@ -43,6 +44,13 @@ _TINY_CONFIG = dict(
     num_register_tokens=4,
 )
 _TINY_SEED = 0
+#: The random backbones built locally: registry name -> (cache folder name, config). The
+#: ``-small`` one halves the width as ViT-S/14 halves ViT-B/14's (384 vs 768).
+_TINY_BACKBONES = {
+    "tiny": ("dinov2-tiny", _TINY_CONFIG),
+    "tiny-small": ("dinov2-tiny-small", {**_TINY_CONFIG, "hidden_size": 16,
+                                         "num_attention_heads": 1}),
+}
 
 
 @contextlib.contextmanager
@@ -59,9 +67,11 @@ def _quiet_transformers() -> Iterator[None]:
             hf_logging.enable_progress_bar()
 
 
-def tiny_backbone_dir() -> Path:
-    """Build (once) and return the folder of the tiny random DINOv2-with-registers checkpoint."""
-    target = cache_dir() / "models" / "dinov2-tiny"
+def tiny_backbone_dir(name: str = "tiny") -> Path:
+    """Build (once) and return the folder of a tiny random DINOv2-with-registers checkpoint
+    (``tiny`` or ``tiny-small``)."""
+    folder, settings = _TINY_BACKBONES[name]
+    target = cache_dir() / "models" / folder
     if (target / "config.json").is_file():
         return target
     from safetensors.torch import save_file
@@ -69,9 +79,9 @@ def tiny_backbone_dir() -> Path:
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(_TINY_SEED)
-        model = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**_TINY_CONFIG))
+        model = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**settings))
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".dinov2-tiny.", dir=target.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=target.parent))
     try:
         # Not save_pretrained: under torchrun it writes nothing on the ranks other than 0.
         model.config.to_json_file(tmp / "config.json")
@@ -88,8 +98,8 @@ def tiny_backbone_dir() -> Path:
 
 def resolve_backbone(name_or_path: str, allow_download: bool = False) -> Path:
     """Local folder of a backbone: registry name, folder or hub id (offline by default)."""
-    if name_or_path == "tiny":
-        return tiny_backbone_dir()
+    if name_or_path in _TINY_BACKBONES:
+        return tiny_backbone_dir(name_or_path)
     source = BACKBONES.get(name_or_path) or name_or_path
     return resolve_checkpoint(
         source, allow_download=allow_download, what="DINOv2 backbone", flag="--allow-download"
@@ -165,19 +175,24 @@ def load_backbone(
     taps: tuple[int, ...] = DEFAULT_TAPS,
     norm: bool = True,
     allow_download: bool = False,
+    allow_pickle: bool = False,
 ) -> FrozenDinov2:
     """Load a frozen DINOv2-with-registers backbone by registry name, folder or hub id
-    (``norm``: the final LayerNorm on the taps)."""
+    (``norm``: the final LayerNorm on the taps). A folder holding only pickled weights
+    (``pytorch_model.bin``) loads only with ``allow_pickle`` (``affprobe.weights.weight_files``).
+    """
     from transformers import Dinov2WithRegistersModel
 
     folder = resolve_backbone(name_or_path, allow_download=allow_download)
-    fix = ("delete the folder; it is rebuilt on the next use" if name_or_path == "tiny"
+    fix = ("delete the folder; it is rebuilt on the next use" if name_or_path in _TINY_BACKBONES
            else "restore the backbone's checkpoint folder")
     read_json(folder / "config.json", fix=fix)  # a missing or corrupt config, named
-    weights = folder / "model.safetensors"
-    where = weights if weights.is_file() else folder
+    files = weight_files(folder, allow_pickle)  # pickled weights only with allow_pickle
+    safe = files[0].suffix == ".safetensors"
+    where = files[0] if len(files) == 1 else folder
     with loading_weights(where, "the DINOv2 backbone", fix), _quiet_transformers():
-        model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32)
+        model = Dinov2WithRegistersModel.from_pretrained(folder, dtype=torch.float32,
+                                                         use_safetensors=safe)
     return FrozenDinov2(model, taps, norm)
 
 

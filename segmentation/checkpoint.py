@@ -89,7 +89,9 @@ def check_weights(path: str | os.PathLike[str], arch: str) -> Path:
     path = Path(path)
     meta = safetensors_metadata(path, fix=_RESTORE_WEIGHTS)
     if meta.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(f"{path} is not an affprobe segmentation checkpoint (metadata {meta})")
+        raise ValueError(f"{path} is not an affprobe segmentation checkpoint (its metadata "
+                         f"{meta}; expected format {WEIGHTS_FORMAT!r}): pass the weights of a "
+                         "`segment train` run")
     if meta.get("arch") != arch:
         raise ValueError(
             f"{path} holds a {meta.get('arch')!r} model but a {arch!r} model was asked for; "

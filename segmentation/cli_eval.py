@@ -10,6 +10,8 @@ Examples::
     segment predict --checkpoint runs/seed42 photos/ --isolation gdino-generic --out out/
     segment report --run ours=runs/s41/eval-test,runs/s42/eval-test --run dlv3=runs/dl/eval-test \\
         --out reports/seg
+    segment report --run ours=runs/s42/eval-test --backbone-ablation vit-b=runs/s42/eval-test \\
+        --backbone-ablation vit-s=runs/vits42/eval-test --normals-audit audit.json --out rep/
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import json
 import sys
 
 from affprobe.config import add_config_arguments, config_from_arguments
+from affprobe.io import read_json
 from segmentation.config import EvalConfig, PredictConfig, ReportConfig
 
 
@@ -58,7 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     rp = subparsers.add_parser(
         "report",
-        help="Tab. 2-4 tables (Markdown/CSV/LaTeX), Fig. 3 bar chart and Fig. 4 grid",
+        help="Tab. 1-5, the backbone ablation and the normals audit (Markdown/CSV/LaTeX), "
+        "Fig. 2-4",
         description="Build tables and figures from evaluation folders. Several folders under one "
         "label (seeds) are reported as mean +- sample std (ddof 1).",
     )
@@ -71,6 +75,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--examples-from", help="evaluation folder whose examples/ feed Fig. 4")
+    rp.add_argument("--isolation", action="append", metavar="REGIME=DIR",
+                    help="Tab. 5: the evaluation of an isolation regime; repeatable")
+    rp.add_argument("--backbone-ablation", action="append", metavar="ROLE=DIR",
+                    help="the backbone ablation (Sec. 6.3): vit-b=the seed-42 evaluation, "
+                         "vit-s=the ViT-S run's; repeatable")
+    rp.add_argument("--normals-audit", metavar="FILE",
+                    help="the normals audit (Sec. 4.3): a JSON file of `segment normals-audit "
+                         "--out` (or a `segment run` folder's normals-audit.json)")
     rp.set_defaults(func=run_report, spec=add_config_arguments(rp, ReportConfig))
 
 
@@ -103,6 +115,11 @@ def run_eval(args: argparse.Namespace) -> int:
             f"{m['within_22.5']:.1f}/{m['within_30']:.1f}% over {m['pixels']} pixels; best "
             f"constant normal per image: {b['mean']:.2f} deg"
         )
+    frames = result.summary.get("isolation_frames")
+    if frames:
+        print(f"isolation: {frames['scored']} of {frames['frames']} frames scored; fell back: "
+              f"{frames['no_box']} with no box, {frames['empty_mask']} with an empty mask "
+              f"(--isolation-fallback {frames['fallback']})")
     if result.out_dir is not None:
         print(f"wrote {result.out_dir}")
     return 0
@@ -131,6 +148,14 @@ def parse_run(text: str) -> tuple[str, list[str]]:
     return label, folders
 
 
+def _one_folder(text: str, flag: str) -> tuple[str, str]:
+    """``"vit-s=DIR"`` -> ``("vit-s", "DIR")`` with a clear error."""
+    key, sep, folder = text.partition("=")
+    if not (key and sep and folder) or "," in folder:
+        raise ValueError(f"{flag} expects NAME=DIR (one folder), got {text!r}")
+    return key, folder
+
+
 def run_report(args: argparse.Namespace) -> int:
     from segmentation.report import write_report  # lazy: numpy and matplotlib, as above
 
@@ -138,7 +163,21 @@ def run_report(args: argparse.Namespace) -> int:
     for text in args.run:
         label, folders = parse_run(text)
         runs.setdefault(label, []).extend(folders)
-    written = write_report(runs, args.out, examples_from=args.examples_from,
+    isolation = dict(_one_folder(text, "--isolation") for text in args.isolation or ())
+    backbones = dict(_one_folder(text, "--backbone-ablation")
+                     for text in args.backbone_ablation or ())
+    audit = None
+    if args.normals_audit:
+        audit = read_json(args.normals_audit, fix="write it again with `segment normals-audit "
+                                                  "--out FILE`")
+        audit = audit.get("result", audit) if isinstance(audit, dict) else None
+        if not isinstance(audit, dict) or "consistency_raw_deg" not in audit:
+            raise ValueError(f"--normals-audit {args.normals_audit}: not the figures of a normals "
+                             "audit (no consistency_raw_deg); pass a file of `segment "
+                             "normals-audit --out FILE`")
+    written = write_report(runs, args.out, isolation=isolation or None,
+                           backbones=backbones or None, normals_audit=audit,
+                           examples_from=args.examples_from,
                            config=config_from_arguments(args.spec, args))
     for name in sorted(written):
         print(written[name])

@@ -23,12 +23,15 @@ from segmentation.plan import ProtocolConfig
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "run",
-        help="the paper's protocol: five trainings, their evaluations, the report (resumable)",
-        description="Train the decoder at --seeds (41,42,43) with normals, at seed 42 without "
-        "normals and the DeepLabV3 control; evaluate each on the test split (and, with "
-        "--isolation, seed 42 on isolated objects); write Tab. 1-5, Fig. 2-4 and REPORT.md. "
-        "Run the same command again after an interruption: finished trainings and evaluations "
-        "are skipped, a partial training resumes.",
+        help="the paper's segmentation experiment: six trainings, their evaluations, the normals "
+        "audit, the report (resumable)",
+        description="Train the decoder at --seeds (41,42,43) with normals, and at seed 42 "
+        "without normals, on the ViT-S backbone (--no-vit-s leaves it out) and the DeepLabV3 "
+        "control; evaluate each on the test split (and, with --isolation, seed 42 on isolated "
+        "objects); audit the depth-derived normals of --data (--no-normals-audit leaves it "
+        "out); write Tab. 1-5, the backbone ablation, the normals audit, Fig. 2-4 and "
+        "REPORT.md. Run the same command again after an interruption: finished trainings, "
+        "evaluations and the audit are skipped, a partial training resumes.",
     )
     p.set_defaults(func=_run, spec=add_config_arguments(p, ProtocolConfig))
 

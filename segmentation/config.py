@@ -43,17 +43,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from affprobe.config import nested, option, split_list
+from affprobe.config import check_numbers, nested, option, split_list
 from affprobe.device import check_device, cuda_available
 from affprobe.taxonomy import affordance_id
+from affprobe.weights import check_pickle
 
-#: Registry names of the backbones and the Hugging Face ids they stand for (``tiny`` is a
-#: random DINOv2 built locally, see :mod:`segmentation.backbone`).
+#: Registry names of the backbones and the Hugging Face ids they stand for (``tiny`` and
+#: ``tiny-small`` are random DINOv2s built locally, see :mod:`segmentation.backbone`).
 BACKBONES: dict[str, str | None] = {
     "dinov2-base": "facebook/dinov2-with-registers-base",
     "dinov2-small": "facebook/dinov2-with-registers-small",
     "tiny": None,
+    "tiny-small": None,
 }
+#: The ViT-S counterpart of a registry backbone: the backbone ablation of Sec. 6.3.
+SMALL_BACKBONES = {"dinov2-base": "dinov2-small", "tiny": "tiny-small"}
 #: Registry names of the object-isolation models (Sec. 6.3, Tab. 5) and their Hugging Face ids.
 #: The paper names neither size; the defaults are SAM ViT-H (the SAM authors' default model)
 #: and Grounding DINO base (the larger of the two transformers releases).
@@ -72,6 +76,9 @@ DETECTORS: dict[str, str] = {
 REGIMES = ("oracle", "gdino-name", "gdino-generic")
 #: Every setting of ``isolation``: ``none`` (the raw image) and the regimes.
 ISOLATIONS = ("none", *REGIMES)
+#: What a frame whose isolation fell back (no box, or an empty SAM mask) becomes: scored on its
+#: raw image (``raw``), or left out of the scores (``skip``; ``segment predict``: not predicted).
+ISOLATION_FALLBACKS = ("raw", "skip")
 #: The gray the background becomes.
 DEFAULT_GRAY = 128
 #: How ``segment predict`` fits an image to the network input (see :class:`PredictConfig`).
@@ -97,6 +104,15 @@ DEFAULT_MEDIAN = 5
 DEFAULT_MAX_JUMP = 0.05
 #: Cap of the class weights w_c (Eq. 12).
 DEFAULT_WEIGHT_CAP = 15.0
+#: Ranges of number settings shared by several fields (see :func:`affprobe.config.option`).
+SEED_INTERVAL = "[0, inf)"
+WIDTH_INTERVAL = "[1, inf)"
+LOSS_WEIGHT_INTERVAL = "[0, 100]"
+#: The smallest focal length accepted, in pixels (``affprobe act`` checks the same): under one
+#: pixel a 640-pixel-wide image would span more than 179.6 degrees, no pinhole camera, and
+#: intrinsics normalised by the image size (fx ~ 0.8, cx ~ 0.5) are refused instead of giving
+#: points hundreds of times too far out.
+MIN_FOCAL_PX = 1.0
 
 Config = TypeVar("Config")
 
@@ -128,14 +144,24 @@ def _require(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
-def check_intrinsics(values: Sequence[float] | None) -> None:
-    """``None``, or four finite numbers ``fx, fy, cx, cy`` with ``fx, fy > 0``."""
+def check_intrinsics(values: Sequence[float] | None, flag: str = "--intrinsics") -> None:
+    """``None``, or four finite numbers ``fx, fy, cx, cy`` in pixels with ``fx, fy >=``
+    :data:`MIN_FOCAL_PX` (as ``affprobe act`` accepts); else one error naming ``flag``.
+
+    >>> check_intrinsics((525.0, 525.0, 319.5, 239.5))
+    >>> check_intrinsics((0.8, 0.8, 0.5, 0.5))
+    Traceback (most recent call last):
+    ...
+    ValueError: --intrinsics: expected four numbers fx,fy,cx,cy in pixels, ... [0.8, 0.8, 0.5, 0.5]
+    """
     if values is None:
         return
-    values = tuple(values)
+    values = [float(v) for v in values]
     _require(
-        len(values) == 4 and all(math.isfinite(v) for v in values) and min(values[:2]) > 0,
-        f"intrinsics must be four numbers fx,fy,cx,cy with fx, fy > 0, got {list(values)}",
+        len(values) == 4 and all(math.isfinite(v) for v in values)
+        and min(values[:2]) >= MIN_FOCAL_PX,
+        f"{flag}: expected four numbers fx,fy,cx,cy in pixels, all finite, with fx, fy >= "
+        f"{MIN_FOCAL_PX:g} (the focal lengths), got {len(values)} numbers {values}",
     )
 
 
@@ -153,7 +179,8 @@ def check_run_device(device: str) -> None:
 
 
 def _check_tau(tau: float) -> None:
-    _require(0.0 <= tau < 1.0, f"tau must be in [0, 1), got {tau}")
+    _require(0.0 <= tau < 1.0, f"tau must be in [0, 1), got {tau} (--tau: a pixel is in a "
+                               "mask where p > tau)")
 
 
 def _check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
@@ -175,25 +202,22 @@ def frame_size(root: str | os.PathLike[str]) -> tuple[int, int]:
 class AugmentConfig:
     """Ranges of the random joint augmentation of training items (Eq. 16)."""
 
-    rotate_deg: float = option(15.0, help="largest in-plane rotation, degrees")
-    flip_prob: float = option(0.5, help="probability of a horizontal flip")
-    scale_min: float = option(0.85, help="smallest zoom factor")
-    scale_max: float = option(1.2, help="largest zoom factor")
-    translate_frac: float = option(0.1, help="largest shift, as a fraction of the input size")
-    brightness: float = option(0.2, help="largest relative brightness change")
-    contrast: float = option(0.2, help="largest relative contrast change")
-    saturation: float = option(0.2, help="largest relative saturation change")
+    rotate_deg: float = option(15.0, help="largest in-plane rotation, degrees",
+                               interval="[0, 180]")
+    flip_prob: float = option(0.5, help="probability of a horizontal flip", interval="[0, 1]")
+    scale_min: float = option(0.85, help="smallest zoom factor", interval="(0, 10]")
+    scale_max: float = option(1.2, help="largest zoom factor", interval="(0, 10]")
+    translate_frac: float = option(0.1, help="largest shift, as a fraction of the input size",
+                                   interval="[0, 1]")
+    brightness: float = option(0.2, help="largest relative brightness change", interval="[0, 1)")
+    contrast: float = option(0.2, help="largest relative contrast change", interval="[0, 1)")
+    saturation: float = option(0.2, help="largest relative saturation change", interval="[0, 1)")
 
     def validate(self) -> AugmentConfig:
-        _require(self.rotate_deg >= 0, f"rotate_deg must be >= 0, got {self.rotate_deg}")
-        _require(0.0 <= self.flip_prob <= 1.0, f"flip_prob must be in [0, 1], got {self.flip_prob}")
-        _require(0 < self.scale_min <= self.scale_max,
-                 f"need 0 < scale_min <= scale_max, got {self.scale_min} and {self.scale_max}")
-        _require(self.translate_frac >= 0,
-                 f"translate_frac must be >= 0, got {self.translate_frac}")
-        for name in ("brightness", "contrast", "saturation"):
-            value = getattr(self, name)
-            _require(0.0 <= value < 1.0, f"{name} must be in [0, 1), got {value}")
+        check_numbers(self)  # every number finite and in its field's interval, first
+        _require(self.scale_min <= self.scale_max,
+                 f"need 0 < scale_min <= scale_max (--aug-scale-min, --aug-scale-max), got "
+                 f"{self.scale_min} and {self.scale_max}")
         return self
 
 
@@ -201,41 +225,41 @@ class AugmentConfig:
 class DataConfig:
     """How frames become items: crop, size, carve-out, normals and augmentation."""
 
-    crop: int = option(448, help="centre crop of the frame, pixels (then resized to --size)")
-    size: int = option(448, help="network input size, pixels (a multiple of the patch size)")
+    crop: int = option(448, help="centre crop of the frame, pixels (then resized to --size)",
+                       interval="[1, inf)")
+    size: int = option(448, help="network input size, pixels (a multiple of the patch size)",
+                       interval="[1, inf)")
     seed: int = option(42, help="seed of the training run: initialisation, batch order and "
-                                "augmentation")
+                                "augmentation", interval=SEED_INTERVAL)
     split_seed: int = option(0, help="seed of the validation carve-out (and so of the class "
                                      "weights), fixed apart from --seed so that every seed "
-                                     "trains on the same frames")
+                                     "trains on the same frames", interval=SEED_INTERVAL)
     val_fraction: float = option(0.3, help="share of the official training frames held out "
                                            "for validation")
     median: int = option(DEFAULT_MEDIAN, help="median filter size of normals from depth "
-                                              "(0: none)")
+                                              "(0: none)", interval="[0, inf)")
     max_jump: float = option(DEFAULT_MAX_JUMP, help="largest depth step between neighbours of "
-                                                    "one surface, relative to the depth")
+                                                    "one surface, relative to the depth",
+                             interval="(0, inf)")
     intrinsics: tuple[float, ...] | None = option(
-        None, help="fx,fy,cx,cy (default: the folder's intrinsics.json, else Kinect v1)",
-        metavar="FX,FY,CX,CY")
+        None, help="fx,fy,cx,cy in pixels, fx, fy >= 1 (default: the folder's intrinsics.json, "
+                   "else Kinect v1)", metavar="FX,FY,CX,CY")
     normals_source: str = option("depth", choices=NORMAL_SOURCES,
                                  help="depth (Sec. 4.3) or a synthetic set's exact normal files")
     normals_cache: str = option("auto", help="auto (the affprobe cache), none, or a folder")
     augment: bool = option(True, help="random joint augmentation of training items")
     augmentation: AugmentConfig = nested(AugmentConfig, prefix="aug-")
     max_frames: int | None = option(None, metavar="N",
-                                    help="use N evenly spaced frames of each split")
+                                    help="use N evenly spaced frames of each split",
+                                    interval="[1, inf)")
 
     def validate(self) -> DataConfig:
-        _require(self.crop > 0 and self.size > 0,
-                 f"crop and size must be positive, got {self.crop} and {self.size}")
+        check_numbers(self)  # every number finite and in its field's interval, first
         _require(0.0 < self.val_fraction < 1.0,
-                 f"val_fraction must be in (0, 1), got {self.val_fraction}")
+                 f"val_fraction must be in (0, 1), got {self.val_fraction} (--val-fraction)")
         check_median(self.median)
-        _require(self.max_jump > 0, f"max_jump must be > 0, got {self.max_jump}")
         check_intrinsics(self.intrinsics)
         _check_choice("normals_source", self.normals_source, NORMAL_SOURCES)
-        _require(self.max_frames is None or self.max_frames >= 1,
-                 f"max_frames must be >= 1, got {self.max_frames}")
         self.augmentation.validate()
         return self
 
@@ -247,23 +271,33 @@ class ModelConfig:
     arch: str = option("dinov2-decoder", choices=ARCHITECTURES,
                        help="the decoder over frozen DINOv2, or the DeepLabV3 control")
     backbone: str = option("dinov2-base",
-                           help="dinov2-base, dinov2-small, tiny, a local folder or a hub id")
+                           help="dinov2-base, dinov2-small, tiny, tiny-small, a local folder or "
+                                "a hub id")
     allow_download: bool = option(False, help="fetch the backbone if it is not cached")
+    allow_pickle: bool = option(False, help="load a backbone (or --deeplab-weights) stored only "
+                                            "as pickled weights (.bin, .pt: they can run code "
+                                            "when loaded); only for files you trust")
     no_normals: bool = option(False, help="segmentation only: no normal head, "
                                           "lambda_n = lambda_s = 0")
-    taps: tuple[int, ...] = option(DEFAULT_TAPS, help="0-based backbone blocks tapped")
+    taps: tuple[int, ...] = option(DEFAULT_TAPS, help="0-based backbone blocks tapped",
+                                   interval="[0, inf)")
     tap_norm: bool = option(True, help="apply the backbone's final LayerNorm to every tap "
                                        "(default on: the taps DINOv2's own "
                                        "get_intermediate_layers(norm=True) gives and DPT / Depth "
                                        "Anything heads read); --no-tap-norm: the raw block "
                                        "outputs")
     detail_channels: tuple[int, ...] = option((32, 64, 96, 128),
-                                              help="widths of the spatial-detail encoder")
-    proj_channels: int = option(256, help="width of each tap's 1x1 projection")
-    fusion_channels: int = option(256, help="width of the fused tap features")
+                                              help="widths of the spatial-detail encoder",
+                                              interval=WIDTH_INTERVAL)
+    proj_channels: int = option(256, help="width of each tap's 1x1 projection",
+                                interval=WIDTH_INTERVAL)
+    fusion_channels: int = option(256, help="width of the fused tap features",
+                                  interval=WIDTH_INTERVAL)
     decoder_channels: tuple[int, ...] = option((160, 112, 64, 32),
-                                               help="widths of the fusion stages")
-    normal_hidden: int = option(32, help="hidden width of the normal head")
+                                               help="widths of the fusion stages",
+                                               interval=WIDTH_INTERVAL)
+    normal_hidden: int = option(32, help="hidden width of the normal head",
+                                interval=WIDTH_INTERVAL)
     deeplab_weights: str | None = option(
         None, metavar="FILE",
         help="deeplabv3: a local torchvision DeepLabV3-ResNet50 or ResNet-50 state dict to start "
@@ -271,6 +305,7 @@ class ModelConfig:
              "starts from random weights and is labelled 'random init' in every report")
 
     def validate(self) -> ModelConfig:
+        check_numbers(self)
         _check_choice("arch", self.arch, ARCHITECTURES)
         if self.arch == "dinov2-decoder":
             _check_backbone(self.backbone)
@@ -284,14 +319,12 @@ class ModelConfig:
                      f"decoder_channels {list(self.decoder_channels)} and detail_channels "
                      f"{list(self.detail_channels)} must have the same length (one fusion "
                      "stage per skip)")
-            widths = (*self.detail_channels, *self.decoder_channels, self.proj_channels,
-                      self.fusion_channels, self.normal_hidden)
-            _require(min(widths) > 0, f"every channel width must be positive, got {widths}")
             _require(self.deeplab_weights is None,
                      "deeplab_weights is only used with --arch deeplabv3")
         elif self.deeplab_weights is not None:
             path = Path(self.deeplab_weights).expanduser()
             _require(path.is_file(), f"DeepLabV3 weights file {path} does not exist")
+            check_pickle([path], self.allow_pickle)  # a .pth only with --allow-pickle
         return self
 
     def patch_size(self) -> int | None:
@@ -326,16 +359,21 @@ class TrainConfig(DataConfig, ModelConfig):
 
     data: str = option("", help="UMD-layout folder (real UMD or affprobe synthetic scenes)")
     out: str = option("", help="run folder", required=True)
-    epochs: int = option(25, help="epochs of the schedule")
+    epochs: int = option(25, help="epochs of the schedule", interval="[1, inf)")
     batch_size: int = option(8, help="global batch size (split over the processes)")
-    lr: float = option(1e-4, help="AdamW peak learning rate")
-    weight_decay: float = option(1e-4, help="AdamW weight decay")
-    warmup_epochs: float = option(2.0, help="linear warm-up, then cosine decay to 0")
-    lambda_n: float = option(5.0, help="weight of the normal cosine loss")
-    lambda_s: float = option(0.5, help="weight of the edge-aware smoothness prior")
-    gamma: float = option(10.0, help="image-edge sensitivity of the smoothness prior")
-    weight_cap: float = option(DEFAULT_WEIGHT_CAP, help="cap of the class weights w_c")
-    num_workers: int = option(2, help="data-loading worker processes")
+    lr: float = option(1e-4, help="AdamW peak learning rate", interval="(0, 1]")
+    weight_decay: float = option(1e-4, help="AdamW weight decay", interval="[0, 1]")
+    warmup_epochs: float = option(2.0, help="linear warm-up, then cosine decay to 0",
+                                  interval="[0, inf)")
+    lambda_n: float = option(5.0, help="weight of the normal cosine loss",
+                             interval=LOSS_WEIGHT_INTERVAL)
+    lambda_s: float = option(0.5, help="weight of the edge-aware smoothness prior",
+                             interval=LOSS_WEIGHT_INTERVAL)
+    gamma: float = option(10.0, help="image-edge sensitivity of the smoothness prior",
+                          interval="[0, 1000]")
+    weight_cap: float = option(DEFAULT_WEIGHT_CAP, help="cap of the class weights w_c",
+                               interval="(0, 1000]")
+    num_workers: int = option(2, help="data-loading worker processes", interval="[0, inf)")
     device: str = option("auto", help="auto, cpu, cuda or cuda:N")
     amp: bool = option(True, help="bf16 autocast on CUDA")
     curves: bool = option(True, help="draw curves.png (Fig. 2) after every epoch")
@@ -345,15 +383,11 @@ class TrainConfig(DataConfig, ModelConfig):
     def validate(self) -> TrainConfig:
         """Check every setting, then the data folder (its first frame's size) and the device;
         return ``self``."""
+        check_numbers(self)  # every number finite and in its field's interval, first
         DataConfig.validate(self)
         ModelConfig.validate(self)
-        for name in ("epochs", "batch_size"):
-            _require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
-        _require(self.lr > 0, f"lr must be > 0, got {self.lr}")
-        for name in ("weight_decay", "warmup_epochs", "lambda_n", "lambda_s", "gamma",
-                     "num_workers"):
-            _require(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
-        _require(self.weight_cap > 0, f"weight_cap must be > 0, got {self.weight_cap}")
+        _require(self.batch_size >= 1,
+                 f"batch_size must be >= 1, got {self.batch_size} (--batch-size)")
         patch = self.patch_size()
         if patch:
             _require(self.size % patch == 0,
@@ -379,16 +413,16 @@ class IsolationConfig:
                            help="Grounding DINO checkpoint of the gdino-* regimes: "
                                 "grounding-dino-tiny, grounding-dino-base, a local folder or a "
                                 "hub id")
-    box_threshold: float = option(0.35, help="Grounding DINO keeps the boxes scoring above it")
-    gray: int = option(DEFAULT_GRAY, help="gray level (0-255, every channel) of the background")
+    box_threshold: float = option(0.35, help="Grounding DINO keeps the boxes scoring above it",
+                                  interval="[0, 1)")
+    gray: int = option(DEFAULT_GRAY, help="gray level (0-255, every channel) of the background",
+                       interval="[0, 255]")
     allow_download: bool = option(False, help="fetch a checkpoint that is not cached")
 
     def validate(self) -> IsolationConfig:
+        check_numbers(self)
         _check_model("segmenter", self.segmenter, SEGMENTERS)
         _check_model("detector", self.detector, DETECTORS)
-        _require(0.0 <= self.box_threshold < 1.0,
-                 f"box_threshold must be in [0, 1), got {self.box_threshold}")
-        _require(0 <= self.gray <= 255, f"gray must be in 0..255, got {self.gray}")
         return self
 
 
@@ -402,34 +436,39 @@ class EvalConfig:
     composited onto gray before the model sees it, Tab. 5) with its models in ``isolator``.
     """
 
-    beta2: float = option(0.3, help="beta^2 of the weighted F-measure")
+    beta2: float = option(0.3, help="beta^2 of the weighted F-measure", interval="(0, inf)")
     tau: float = option(DEFAULT_TAU, help="Eq. (3) threshold on the sigmoid maps")
     split: str = option("test", choices=SPLITS, help="split to evaluate")
     weights: str = option("best", choices=WEIGHTS, help="which weights of the run")
     normal_region: str = option("object", choices=NORMAL_REGIONS,
                                 help="pixels scored for normals: object (label > 0) or every "
                                      "pixel with a valid target normal")
-    batch_size: int = option(4, help="frames per forward pass")
+    batch_size: int = option(4, help="frames per forward pass", interval="[1, inf)")
     device: str = option("cpu", help="cpu, cuda, cuda:N or auto")
-    examples: int = option(6, help="frames (one per tool) saved for the Fig. 4 grid")
-    limit: int | None = option(None, metavar="N", help="evaluate only the first N images")
+    examples: int = option(6, help="frames (one per tool) saved for the Fig. 4 grid",
+                           interval="[0, inf)")
+    limit: int | None = option(None, metavar="N", help="evaluate only the first N images",
+                               interval="[1, inf)")
     progress: bool = option(True, help="show progress bars")
     isolation: str = option("none", choices=ISOLATIONS,
                             help="composite the object onto gray through a SAM mask first "
                                  "(Tab. 5), its box from the ground truth (oracle) or Grounding "
                                  "DINO with the category name or a generic prompt")
+    isolation_fallback: str = option(
+        "raw", choices=ISOLATION_FALLBACKS,
+        help="a frame whose isolation fell back (no box, or an empty SAM mask): raw: scored on "
+             "its raw image; skip: left out of the scores (the isolation table says how many "
+             "frames were scored)")
     isolator: IsolationConfig = nested(IsolationConfig, prefix="")
 
     def validate(self) -> EvalConfig:
-        _require(self.beta2 > 0, f"beta2 must be > 0, got {self.beta2}")
+        check_numbers(self)  # every number finite and in its field's interval, first
         _check_tau(self.tau)
         _check_choice("split", self.split, SPLITS)
         _check_choice("weights", self.weights, WEIGHTS)
         _check_choice("normal_region", self.normal_region, NORMAL_REGIONS)
-        _require(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
-        _require(self.examples >= 0, f"examples must be >= 0, got {self.examples}")
-        _require(self.limit is None or self.limit >= 1, f"limit must be >= 1, got {self.limit}")
         _check_choice("isolation", self.isolation, ISOLATIONS)
+        _check_choice("isolation_fallback", self.isolation_fallback, ISOLATION_FALLBACKS)
         self.isolator.validate()
         check_run_device(self.device)
         return self
@@ -444,7 +483,8 @@ class PredictConfig:
         help="affordances to pack (comma-separated; default: every class found)")
     intrinsics: tuple[float, ...] | None = option(
         None, metavar="FX,FY,CX,CY",
-        help="the image's fx,fy,cx,cy (default: Kinect v1, scaled to the image size)")
+        help="the image's fx,fy,cx,cy in pixels, fx, fy >= 1 (default: Kinect v1, scaled to the "
+             "image size)")
     tau: float = option(DEFAULT_TAU, help="mask threshold of the packets (Eq. 2)")
     device: str = option("cpu", help="cpu, cuda, cuda:N or auto")
     weights: str = option("best", choices=WEIGHTS, help="which weights of the run")
@@ -458,11 +498,16 @@ class PredictConfig:
                                  "(gdino-name) or a generic prompt (gdino-generic)")
     object_name: str | None = option(None, metavar="NAME",
                                      help="the object's name, for --isolation gdino-name")
+    isolation_fallback: str = option(
+        "raw", choices=ISOLATION_FALLBACKS,
+        help="an image whose isolation fell back (no box, or an empty SAM mask): raw: predicted "
+             "on as it is; skip: not predicted (no packets; its JSON says why)")
     isolator: IsolationConfig = nested(IsolationConfig, prefix="")
     sheet_rows: int = option(8, help="images per contact-sheet page written with --out "
-                                     "(0: none)")
+                                     "(0: none)", interval="[0, inf)")
 
     def validate(self) -> PredictConfig:
+        check_numbers(self)
         for task in self.tasks or ():
             affordance_id(task)
         check_intrinsics(self.intrinsics)
@@ -470,13 +515,13 @@ class PredictConfig:
         _check_choice("weights", self.weights, WEIGHTS)
         _check_choice("fit", self.fit, FITS)
         _check_choice("isolation", self.isolation, ISOLATIONS)
+        _check_choice("isolation_fallback", self.isolation_fallback, ISOLATION_FALLBACKS)
         _require(self.isolation != "oracle", "isolation 'oracle' takes its box from the ground "
                  "truth, which plain images lack; use gdino-name or gdino-generic (oracle is "
                  "for segment eval)")
         _require(self.isolation != "gdino-name" or bool(self.object_name),
                  "isolation 'gdino-name' prompts Grounding DINO with the object's name; give "
                  "it with --object-name (object_name)")
-        _require(self.sheet_rows >= 0, f"sheet_rows must be >= 0, got {self.sheet_rows}")
         self.isolator.validate()
         check_run_device(self.device)
         return self
@@ -492,7 +537,10 @@ class ReportConfig:
                               help="a line shown under the heading and under every figure")
 
     def validate(self) -> ReportConfig:
-        _require(self.max_examples >= 1, f"max_examples must be >= 1, got {self.max_examples}")
+        check_numbers(self)
+        _require(self.max_examples >= 1, f"max_examples must be >= 1, got {self.max_examples} "
+                                         "(--max-examples; --report-max-examples of segment "
+                                         "run)")
         return self
 
 
@@ -501,15 +549,17 @@ class NormalsConfig:
     """Settings of ``segment normals`` (normals of one depth map)."""
 
     intrinsics: tuple[float, ...] | None = option(
-        None, metavar="FX,FY,CX,CY", help="fx,fy,cx,cy (default: Kinect v1 525,525,320,240)")
-    median: int = option(DEFAULT_MEDIAN, help="median filter size (0: none)")
+        None, metavar="FX,FY,CX,CY",
+        help="fx,fy,cx,cy in pixels, fx, fy >= 1 (default: Kinect v1 525,525,320,240)")
+    median: int = option(DEFAULT_MEDIAN, help="median filter size (0: none)", interval="[0, inf)")
     max_jump: float = option(DEFAULT_MAX_JUMP, help="largest depth step between neighbours of "
                                                     "one surface, relative to the depth")
 
     def validate(self) -> NormalsConfig:
+        check_numbers(self)
         check_intrinsics(self.intrinsics)
         check_median(self.median)
-        _require(self.max_jump > 0, f"max_jump must be > 0, got {self.max_jump}")
+        _require(self.max_jump > 0, f"max_jump must be > 0, got {self.max_jump} (--max-jump)")
         return self
 
 
@@ -519,16 +569,20 @@ class AuditConfig:
 
     split: str = option("train", choices=("train", "test", "all"), help="frames to audit")
     limit: int | None = option(50, metavar="N", help="a seeded sample of N frames (0: all)")
-    seed: int = option(0, help="seed of the frame sample")
-    median: int = option(DEFAULT_MEDIAN, help="median filter size of the filtered field")
+    seed: int = option(0, help="seed of the frame sample", interval=SEED_INTERVAL)
+    median: int = option(DEFAULT_MEDIAN, help="median filter size of the filtered field",
+                         interval="[0, inf)")
     all_pixels: bool = option(False, help="all valid pixels, not only the annotated region")
     intrinsics: tuple[float, ...] | None = option(
-        None, metavar="FX,FY,CX,CY", help="fx,fy,cx,cy (default: the folder's or Kinect v1)")
+        None, metavar="FX,FY,CX,CY",
+        help="fx,fy,cx,cy in pixels, fx, fy >= 1 (default: the folder's or Kinect v1)")
     progress: bool = option(True, help="show a progress bar")
 
     def validate(self) -> AuditConfig:
+        check_numbers(self)
         _check_choice("split", self.split, ("train", "test", "all"))
-        _require(self.limit is None or self.limit >= 0, f"limit must be >= 0, got {self.limit}")
+        _require(self.limit is None or self.limit >= 0,
+                 f"limit must be >= 0, got {self.limit} (--limit; --audit-limit of segment run)")
         check_median(self.median)
         check_intrinsics(self.intrinsics)
         return self

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from affprobe.taxonomy import NUM_AFFORDANCES
-from affprobe.weights import load_safetensors
+from affprobe.weights import load_pickled, load_safetensors
 
 #: ImageNet statistics, which torchvision's ResNet weights expect.
 IMAGE_MEAN = (0.485, 0.456, 0.406)
@@ -64,15 +64,18 @@ class DeepLabV3Affordance(nn.Module):
                 pool_norm.train()
         return {"logits": logits, "normals": None}
 
-    def load_local_weights(self, path: str | os.PathLike[str]) -> list[str]:
-        """Load a local DeepLabV3-ResNet50 or ResNet-50 state dict; return the keys left random."""
+    def load_local_weights(self, path: str | os.PathLike[str],
+                           allow_pickle: bool = False) -> list[str]:
+        """Load a local DeepLabV3-ResNet50 or ResNet-50 state dict; return the keys left random.
+        A pickled file (``.pth``) loads only with ``allow_pickle`` (affprobe.weights)."""
         path = Path(path).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"DeepLabV3 weights file {path} does not exist")
+        fix = "restore it, or pass another --deeplab-weights"
         if path.suffix == ".safetensors":
-            state = load_safetensors(path, fix="restore it, or pass another --deeplab-weights")
+            state = load_safetensors(path, fix=fix)
         else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
+            state = load_pickled(path, allow_pickle=allow_pickle, fix=fix)
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
         if not isinstance(state, dict) or not state:
@@ -111,5 +114,5 @@ def build_deeplabv3(config: Any | None = None) -> DeepLabV3Affordance:
     model = DeepLabV3Affordance()
     weights = getattr(config, WEIGHTS_FIELD, None) if config is not None else None
     if weights:
-        model.load_local_weights(weights)
+        model.load_local_weights(weights, allow_pickle=getattr(config, "allow_pickle", False))
     return model

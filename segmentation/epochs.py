@@ -17,18 +17,26 @@ Run folder layout::
 
 An epoch is committed in steps, each durable before the next:
 
-1. its files are written into ``epochs/.epoch-0003.<random>.tmp/`` and flushed;
+1. its files are written into a temporary folder carrying affprobe's mark,
+   ``epochs/.epoch-0003.affprobe-<pid>-<random>.tmp/`` (:func:`affprobe.io.make_temporary`),
+   and flushed;
 2. that folder is renamed to ``epochs/epoch-0003``;
 3. ``current.json`` is replaced (atomically) by one naming it: **the commit point**;
-4. the other epoch folders are removed;
+4. the other epoch folders this run wrote are removed (each renamed to a marked temporary
+   first, so a kill mid-removal leaves no half epoch folder);
 5. the run folder's own files are refreshed from it (each renamed into place), and the curve
    is drawn.
 
 A kill or a failed write before step 3 leaves the previous epoch current and whole; after it,
-the new one. The next start removes whatever is not the committed epoch (:func:`tidy`) and
-redoes steps 4-5 (:func:`publish`). Resuming reads exactly the folder ``current.json`` names,
-after checking every file against its SHA-256. Paths in ``current.json`` are relative, so a
-moved or copied run folder resumes.
+the new one. The next start first checks the run (:func:`leftovers`: nothing is removed
+before every refusal), then removes what a killed run left (:func:`tidy`): the marked
+temporaries of epoch folders and the epoch folders it can tell it wrote that are not the
+committed one (:func:`written_here`), never anything else in ``epochs/`` and never through a
+symbolic link; a linked ``epochs/``, an ``epoch-NNNN`` it did not write, and epoch folders
+without ``current.json`` are refused with nothing removed. Then it redoes steps 4-5
+(:func:`publish`). Resuming reads exactly the folder ``current.json`` names (every field of
+it checked), after checking every file against its SHA-256. Paths in ``current.json`` are
+relative, so a moved or copied run folder resumes.
 
 Example:
     >>> committed = current(seg_run)
@@ -42,16 +50,28 @@ Example:
 
 from __future__ import annotations
 
+import csv
 import errno
 import hashlib
 import os
+import re
 import shutil
-import tempfile
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from affprobe.errors import CorruptFileError
-from affprobe.io import atomic_path, commit, fsync_tree, read_json, sha256_file, write_json
+from affprobe.errors import CorruptFileError, FolderOwnershipError
+from affprobe.io import (
+    atomic_path,
+    commit,
+    fsync_tree,
+    is_temporary,
+    make_temporary,
+    sha256_file,
+    write_json,
+)
+from affprobe.records import read_object, require
+from affprobe.runfolder import is_within, remove_within
 from segmentation.config import weights_file
 from segmentation.plots import plot_curves
 
@@ -65,6 +85,9 @@ CURVES = "curves.png"
 #: The files of an epoch folder (each checked against its SHA-256 on resume).
 EPOCH_FILES = (LAST, BEST, STATE, METRICS)
 POINTER_FORMAT = "affprobe-segmentation-epoch-1"
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+#: The name of an epoch folder, ``epoch-0003``.
+_EPOCH_NAME = re.compile(r"epoch-(\d{4,})")
 #: Errors of ``os.link`` that mean "no hard links here": the file is copied instead.
 _NO_LINKS = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP,
              errno.ENOSYS}
@@ -89,22 +112,36 @@ def _fix(run_dir: Path) -> str:
 
 
 def current(run_dir: str | os.PathLike[str]) -> Committed | None:
-    """The committed epoch named by ``current.json``, or None before the first commit."""
+    """The committed epoch named by ``current.json``, or None before the first commit.
+
+    Every field is checked (:func:`affprobe.records.require`): a malformed one is one line
+    naming the file and the field.
+    """
     run_dir = Path(run_dir)
     path = run_dir / POINTER
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         return None
-    record = read_json(path, fix=_fix(run_dir))
-    try:
-        epoch = int(record["epoch"])
-        folder = run_dir / record["folder"]
-        sha256 = {name: str(record["sha256"][name]) for name in EPOCH_FILES}
-        valid = record["format"] == POINTER_FORMAT and folder == epoch_folder(run_dir, epoch)
-    except (KeyError, TypeError, ValueError):
-        valid = False
-    if not valid:
-        raise CorruptFileError(f"{path}: not an epoch pointer of {POINTER_FORMAT!r}; "
-                               f"{_fix(run_dir)}")
+    fix = _fix(run_dir)
+    record = read_object(path, fix=fix)
+    kind = require(record, "format", str, path, fix=fix)
+    if kind != POINTER_FORMAT:
+        raise CorruptFileError(f"{path}: field format is {kind!r}; expected {POINTER_FORMAT!r} "
+                               f"(an epoch pointer of affprobe's); {fix}")
+    epoch = require(record, "epoch", int, path, fix=fix, interval="[1, inf)")
+    folder = epoch_folder(run_dir, epoch)
+    named = require(record, "folder", str, path, fix=fix)
+    if named != folder.relative_to(run_dir).as_posix():
+        raise CorruptFileError(f"{path}: field folder is {named!r}; expected "
+                               f"{folder.relative_to(run_dir).as_posix()!r} (the folder of its "
+                               f"epoch {epoch}); {fix}")
+    require(record, "sha256", dict, path, fix=fix)
+    sha256 = {}
+    for name in EPOCH_FILES:
+        digest = require(record, ("sha256", name), str, path, fix=fix)
+        if not _SHA256.fullmatch(digest):
+            raise CorruptFileError(f"{path}: field sha256[\"{name}\"] is {digest[:70]!r}; "
+                                   f"expected a SHA-256 (64 hex digits); {fix}")
+        sha256[name] = digest
     return Committed(epoch, folder, sha256)
 
 
@@ -172,7 +209,8 @@ def commit_epoch(run_dir: str | os.PathLike[str], epoch: int, *, weights: bytes,
         raise ValueError("the first committed epoch is the best so far: pass improved=True")
     final = epoch_folder(run_dir, epoch)
     final.parent.mkdir(exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    _check_epochs_folder(run_dir)
+    tmp = make_temporary(final, folder=True)
     data = metrics.encode("utf-8")
     sha256 = {LAST: hashlib.sha256(weights).hexdigest(), STATE: hashlib.sha256(state).hexdigest(),
               METRICS: hashlib.sha256(data).hexdigest()}
@@ -184,8 +222,10 @@ def commit_epoch(run_dir: str | os.PathLike[str], epoch: int, *, weights: bytes,
         _write(tmp / METRICS, data)
         _usual_mode(tmp)
         fsync_tree(tmp)
-        if final.exists():  # left by a run killed between steps 2 and 3
-            shutil.rmtree(final)
+        if final.exists() or final.is_symlink():  # left by a run killed between steps 2 and 3
+            if not written_here(final, run_dir):
+                raise FolderOwnershipError(_foreign(final))
+            discard(final, run_dir)
         commit(tmp, final)
         write_json(run_dir / POINTER, {
             "format": POINTER_FORMAT,
@@ -194,13 +234,13 @@ def commit_epoch(run_dir: str | os.PathLike[str], epoch: int, *, weights: bytes,
             "sha256": {name: sha256[name] for name in EPOCH_FILES},
         })
     except BaseException as err:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_within(tmp, run_dir)
         try:
             named = current(run_dir)
         except (OSError, ValueError):
             named = previous
-        if final.exists() and (named is None or named.folder != final):
-            shutil.rmtree(final, ignore_errors=True)
+        if written_here(final, run_dir) and (named is None or named.folder != final):
+            discard(final, run_dir)
         where = str(getattr(err, "filename", None) or "")
         if isinstance(err, OSError) and where.startswith(str(tmp)):  # name the epoch's file
             raise OSError(err.errno, err.strerror, str(final) + where[len(str(tmp)):]) from None
@@ -208,23 +248,131 @@ def commit_epoch(run_dir: str | os.PathLike[str], epoch: int, *, weights: bytes,
     return Committed(epoch, final, sha256)
 
 
-def tidy(run_dir: str | os.PathLike[str]) -> Committed | None:
-    """Remove every epoch folder and temporary that is not the committed epoch; return it.
+def _epoch_number(name: str) -> int | None:
+    """3 for ``epoch-0003``; None for any other name."""
+    found = _EPOCH_NAME.fullmatch(name)
+    return int(found.group(1)) if found else None
 
-    Call it only while holding the run folder's lock.
-    """
+
+def _is_epoch_temporary(name: str) -> bool:
+    """True for the temporary of an epoch folder (``.epoch-0003.affprobe-<pid>-<random>.tmp``),
+    left by a run killed while writing or discarding it."""
+    return is_temporary(name) and _epoch_number(name[1:].partition(".")[0]) is not None
+
+
+def written_here(folder: str | os.PathLike[str], run_dir: str | os.PathLike[str]) -> bool:
+    """Whether ``folder`` is an epoch folder as :func:`commit_epoch` writes it: a folder (not a
+    link) inside ``run_dir`` named ``epoch-NNNN``, holding exactly :data:`EPOCH_FILES` as plain
+    files, whose ``metrics.csv`` (the epoch's own record) has one row per epoch, the last of
+    epoch NNNN. Only such folders (and marked temporaries) are ever removed from ``epochs/``."""
+    folder = Path(folder)
+    number = _epoch_number(folder.name)
+    if number is None or not is_within(folder, run_dir):
+        return False
+    try:
+        if not stat.S_ISDIR(folder.lstat().st_mode):
+            return False
+        with os.scandir(folder) as scan:
+            entries = {entry.name: entry.is_file(follow_symlinks=False) for entry in scan}
+        if sorted(entries) != sorted(EPOCH_FILES) or not all(entries.values()):
+            return False
+        with open(folder / METRICS, newline="", encoding="utf-8") as fh:
+            epochs = [row.get("epoch") for row in csv.DictReader(fh)]
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return False
+    return epochs == [str(n) for n in range(1, number + 1)]
+
+
+def discard(folder: Path, run_dir: Path) -> None:
+    """Remove an epoch folder of this run: first renamed to a marked temporary (so a kill while
+    it is removed leaves a name the next start removes, never half an epoch folder), then
+    removed, never through a symbolic link."""
+    tmp = make_temporary(folder, folder=True)
+    try:
+        os.replace(folder, tmp)  # onto the empty temporary folder
+    except OSError:
+        tmp.rmdir()
+        raise
+    remove_within(tmp, run_dir)
+
+
+def _foreign(path: Path) -> str:
+    return (f"{path} is not an epoch folder this run wrote (one holds exactly "
+            f"{', '.join(EPOCH_FILES)}, with a metrics row per epoch); nothing was removed: "
+            f"move it out of {path.parent} and run the same command again")
+
+
+def _check_epochs_folder(run_dir: Path) -> Path:
+    """``run_dir/epochs``, refused in one line when it is a link or a file."""
+    epochs = run_dir / EPOCHS
+    if epochs.is_symlink():
+        raise FolderOwnershipError(
+            f"{epochs} is a symbolic link (to {os.readlink(epochs)}); a run's epoch folders lie "
+            f"in its own folder: nothing was removed; replace the link by the folder it points "
+            f"to, or delete {run_dir} to start the run over")
+    if epochs.exists() and not epochs.is_dir():
+        raise FolderOwnershipError(f"{epochs} is a file; expected the run's folder of epochs: "
+                                   "move it away and run the same command again")
+    return epochs
+
+
+def leftovers(run_dir: str | os.PathLike[str]) -> tuple[Committed | None, list[Path]]:
+    """The committed epoch and what a killed run left in ``epochs/``: the epoch folders this run
+    wrote that are not the committed one (:func:`written_here`) and the marked temporaries of
+    epoch folders. Nothing is removed here; anything else in ``epochs/`` (a user's file) is
+    left alone. Refused in one line, before anything is removed: a linked ``epochs/`` or
+    committed epoch folder, an ``epoch-NNNN`` this run did not write, and epoch folders without
+    the ``current.json`` that names the committed one (unless it is the first epoch, renamed
+    into place by a run killed before its pointer was written and before any of the run
+    folder's own files: nothing was committed yet)."""
     run_dir = Path(run_dir)
     committed = current(run_dir)
-    epochs = run_dir / EPOCHS
-    if epochs.is_dir():
-        for path in epochs.iterdir():
-            if committed is not None and path == committed.folder:
-                continue
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+    epochs = _check_epochs_folder(run_dir)
+    if committed is not None and not is_within(committed.folder, run_dir):
+        raise FolderOwnershipError(f"{committed.folder}, the epoch {run_dir / POINTER} names, is "
+                                   f"a symbolic link; a run's epoch folders lie in its own folder: "
+                                   f"replace the link by the folder it points to")
+    if not epochs.is_dir():
+        return committed, []
+    stale, folders = [], []
+    for entry in sorted(epochs.iterdir()):
+        if committed is not None and entry.name == committed.folder.name:
+            continue
+        if _is_epoch_temporary(entry.name) and not entry.is_symlink():
+            stale.append(entry)
+        elif _epoch_number(entry.name) is not None:
+            if not written_here(entry, run_dir):
+                raise FolderOwnershipError(_foreign(entry))
+            folders.append(entry)
+    published = any((run_dir / name).exists() for name in (LAST, BEST, METRICS))
+    first_only = [f.name for f in folders] == [epoch_folder(run_dir, 1).name] and not published
+    if committed is None and folders and not first_only:
+        raise CorruptFileError(
+            f"{run_dir / POINTER} is missing, though {epochs} holds "
+            f"{', '.join(f.name for f in folders)}: the record of which epoch is committed is "
+            f"lost, so nothing was removed; restore {POINTER} from a copy of the run, or delete "
+            f"{run_dir} to start the run over")
+    return committed, stale + folders
+
+
+def tidy(run_dir: str | os.PathLike[str]) -> Committed | None:
+    """Remove what :func:`leftovers` finds; return the committed epoch.
+
+    Call it only while holding the run folder's lock, after every check of the run.
+    """
+    committed, stale = leftovers(run_dir)
+    remove_leftovers(run_dir, stale)
     return committed
+
+
+def remove_leftovers(run_dir: str | os.PathLike[str], stale: list[Path]) -> None:
+    """Remove what :func:`leftovers` found (``stale``); under the run folder's lock."""
+    run_dir = Path(run_dir)
+    for path in stale:
+        if _is_epoch_temporary(path.name):
+            remove_within(path, run_dir)
+        else:
+            discard(path, run_dir)
 
 
 def _holds(path: Path, source: Path, digest: str) -> bool:
@@ -260,3 +408,27 @@ def publish(run_dir: str | os.PathLike[str], committed: Committed, curves: bool 
                 shutil.copyfile(metrics, tmp)
             except OSError as err:
                 raise _named(err, run_dir / METRICS) from None
+
+
+def scored_weights(run_dir: str | os.PathLike[str], which: str) -> tuple[int | None, str | None]:
+    """The committed epoch and the SHA-256 of the run's ``best`` or ``last`` weights file, as an
+    evaluation about to score it records them. A file whose bytes are not the committed epoch's
+    (replaced or edited after training) is refused in one line; a run without ``current.json``
+    (weights saved by other means) gives epoch None. (None, None) where the file is absent:
+    loading it says so."""
+    run_dir = Path(run_dir)
+    name = weights_file(which)
+    path = run_dir / name
+    if not path.is_file():
+        return None, None
+    digest = sha256_file(path)
+    committed = current(run_dir)
+    if committed is None:
+        return None, digest
+    if digest != committed.sha256[name]:
+        raise CorruptFileError(
+            f"{path}: its bytes differ from the SHA-256 that {run_dir / POINTER} records for "
+            f"epoch {committed.epoch} (replaced or edited after training), so it is not the "
+            f"run's weights; `segment train --resume --out {run_dir}` restores it from the "
+            f"committed epoch, or train the run again")
+    return committed.epoch, digest

@@ -14,8 +14,16 @@ Outputs of an evaluation folder:
 * ``normals_per_tool.csv`` (checkpoints predicting normals);
 * ``pred/`` and ``gt/`` label PNGs and ``examples/`` (Fig. 4 material) for checkpoints;
 * ``isolation.csv`` (checkpoints evaluated with ``isolation``): per image, how the object was
-  isolated (:mod:`segmentation.isolation`);
-* ``run.json``: kind ``segment eval``, the config and library versions.
+  isolated (:mod:`segmentation.isolation`), why it fell back if it did, and whether it was
+  scored (``isolation_fallback``: ``raw`` scores a fallen-back frame on its raw image, ``skip``
+  leaves it out of every output but this file); ``summary.json``'s ``isolation_frames`` counts
+  the frames, the fallbacks by reason and the frames scored;
+* ``run.json``: kind ``segment eval``, the config and library versions; for a checkpoint, also
+  the ``epoch`` (as in ``summary.json``) and the ``weights_sha256`` it scored: the run's
+  committed epoch (``current.json``) and the SHA-256 of its weights file, which must be that
+  epoch's (a weights file replaced or edited after training is refused by name). The digest
+  names the file, not the tensors (safetensors orders its header per process), so it stays
+  out of ``summary.json``, which a resumed run reproduces.
 
 The folder is opened with :func:`affprobe.runfolder.output_folder` (owned by ``segment eval``,
 locked, checked for writability before the model loads) and marked before anything else is
@@ -59,7 +67,14 @@ from segmentation.collapse import collapse
 from segmentation.config import EvalConfig, configure
 from segmentation.data import UMDSegmentationDataset
 from segmentation.deeplab import initialisation
-from segmentation.isolation import IsolatedFrames, isolation_settings, load_isolator
+from segmentation.epochs import scored_weights
+from segmentation.isolation import (
+    EMPTY_MASK,
+    NO_BOX,
+    IsolatedFrames,
+    isolation_settings,
+    load_isolator,
+)
 from segmentation.palette import colorize_labels, colorize_normals
 from segmentation.run_config import read_run_config
 from segmentation.scoring import NormalScorer, SegmentationScorer, check_label_map
@@ -177,11 +192,13 @@ def write_outputs(
     out_dir: str | os.PathLike[str],
     scorer: SegmentationScorer,
     normals: NormalScorer | None = None,
+    *,
+    empty_ok: bool = False,
     **extra: Any,
 ) -> EvalResult:
     """Write the CSV, Markdown and JSON outputs of an evaluation (``summary.json`` last);
-    return the result."""
-    result = collect(scorer, normals, **extra)
+    return the result (``empty_ok``: see :func:`collect`)."""
+    result = collect(scorer, normals, empty_ok=empty_ok, **extra)
     out = Path(out_dir)
     write_text(out / "per_image.csv", _csv_text(result.per_image))
     write_text(out / "per_class.csv", _csv_text(result.per_class))
@@ -203,10 +220,12 @@ def _start(out: Path, config: EvalConfig, folders: tuple[str, ...] = (), **extra
 
 
 def collect(
-    scorer: SegmentationScorer, normals: NormalScorer | None = None, **extra: Any
+    scorer: SegmentationScorer, normals: NormalScorer | None = None, *,
+    empty_ok: bool = False, **extra: Any
 ) -> EvalResult:
-    """Gather the scorers' tables into an :class:`EvalResult` (nothing written)."""
-    if not scorer.images:
+    """Gather the scorers' tables into an :class:`EvalResult` (nothing written). No scored image
+    is an error unless ``empty_ok`` (isolation skipped every frame: the scores are NaN)."""
+    if not scorer.images and not empty_ok:
         raise ValueError("nothing was evaluated: no image pairs")
     summary = scorer.summary()
     summary["normals"] = None if normals is None else normals.summary()
@@ -304,15 +323,21 @@ def evaluate_checkpoint(
     With ``isolation`` (``oracle``, ``gdino-name``, ``gdino-generic``) each full frame has its
     object composited onto gray before the crop (:class:`segmentation.isolation.IsolatedFrames`);
     the ground truth is the frame's own, ``isolation.csv`` records each frame's box and source.
+    A frame whose isolation fell back (no box, or an empty SAM mask) is scored on its raw image
+    (``isolation_fallback="raw"``) or left out of the scores, label PNGs and examples
+    (``"skip"``); ``summary["isolation_frames"]`` counts the frames, the fallbacks by reason and
+    the frames scored.
     """
     config = configure(EvalConfig, config, **settings)
     isolated = config.isolation != "none"
     default = f"eval-{config.split}" + (f"-{config.isolation}" if isolated else "")
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / default
     train_config = read_run_config(run_dir)[0]
+    epoch, digest = scored_weights(run_dir, config.weights)  # refused if not the run's own
     extra = {
         "checkpoint": str(run_dir),
         "weights": config.weights,
+        "epoch": epoch,
         "arch": train_config.arch,
         "init": initialisation(train_config),
         "data": str(data_dir),
@@ -325,7 +350,7 @@ def evaluate_checkpoint(
         device = resolve_device(config.device)
         model, train_config = load_run(run_dir, device, config.weights)
         isolator = load_isolator(config.isolation, config.isolator, device)
-        _start(out, config, CHECKPOINT_FOLDERS, **extra)
+        _start(out, config, CHECKPOINT_FOLDERS, **extra, weights_sha256=digest)
         scorer, normal_scorer, records = _run_checkpoint(model, train_config, data_dir, out,
                                                          config, device, isolator)
         if isolated:
@@ -333,15 +358,31 @@ def evaluate_checkpoint(
                 [{"image": name, **_flat_record(record)} for name, record in records.items()]))
             extra["isolation"]["fallbacks"] = sum(
                 r["source"] == "fallback" for r in records.values())
-        return write_outputs(out, scorer, normal_scorer, **extra)
+            extra["isolation_frames"] = isolation_counts(records, config.isolation_fallback)
+        return write_outputs(out, scorer, normal_scorer, empty_ok=isolated, **extra)
+
+
+def isolation_counts(records: dict[str, dict[str, Any]], rule: str) -> dict[str, Any]:
+    """How the frames of an isolated evaluation went: all of them, the fallbacks by reason
+    (no box, empty mask), the fallback rule and the frames scored.
+
+    >>> isolation_counts({"a": {"fallback": None, "scored": True},
+    ...                   "b": {"fallback": "no-box", "scored": False}}, "skip")
+    {'frames': 2, 'no_box': 1, 'empty_mask': 0, 'fallback': 'skip', 'scored': 1}
+    """
+    reasons = [r["fallback"] for r in records.values()]
+    return {"frames": len(records), "no_box": reasons.count(NO_BOX),
+            "empty_mask": reasons.count(EMPTY_MASK), "fallback": rule,
+            "scored": sum(bool(r["scored"]) for r in records.values())}
 
 
 def _flat_record(record: dict[str, Any]) -> dict[str, Any]:
     """An isolation record as CSV columns (the box as x0, y0, x1, y1)."""
     x0, y0, x1, y1 = record["box"] or (None,) * 4
-    return {"source": record["source"], "prompt": record["prompt"], "x0": x0, "y0": y0,
-            "x1": x1, "y1": y1, **{k: record[k] for k in ("score", "detections", "mask_pixels",
-                                                          "warning")}}
+    return {"source": record["source"], "fallback": record["fallback"] or "",
+            "prompt": record["prompt"], "x0": x0, "y0": y0, "x1": x1, "y1": y1,
+            **{k: record[k] for k in ("score", "detections", "mask_pixels", "warning",
+                                      "scored")}}
 
 
 def _run_checkpoint(
@@ -359,6 +400,7 @@ def _run_checkpoint(
         dataset = IsolatedFrames(data_dir, config.split, data_config, isolator)
     if config.limit is not None:
         dataset.frames = dataset.frames[: config.limit]
+    records: dict[str, dict[str, Any]] = getattr(dataset, "records", {})
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=0)
     scorer = SegmentationScorer(beta2=config.beta2)
     normal_scorer: NormalScorer | None = None
@@ -376,6 +418,8 @@ def _run_checkpoint(
             for i in range(preds.shape[0]):
                 instance, frame = batch["frame"]["instance"][i], batch["frame"]["frame"][i]
                 name = label_png_name(instance, frame)[:-4]
+                if not _scored(records.get(name), config.isolation_fallback):
+                    continue
                 label = batch["label"][i].numpy().astype(np.uint8)
                 write_label_png(out / "pred" / f"{name}.png", preds[i])
                 write_label_png(out / "gt" / f"{name}.png", label)
@@ -392,4 +436,13 @@ def _run_checkpoint(
                     examples.append((name, batch["image"][i], label, preds[i], pred_n))
     for example in examples:
         _save_example(out / "examples", *example)
-    return scorer, normal_scorer, getattr(dataset, "records", {})
+    return scorer, normal_scorer, records
+
+
+def _scored(record: dict[str, Any] | None, rule: str) -> bool:
+    """Whether a frame enters the scores (recorded in its isolation record): every frame, but
+    under ``rule`` ``skip`` one whose isolation fell back."""
+    if record is None:  # no isolation
+        return True
+    record["scored"] = record["source"] != "fallback" or rule == "raw"
+    return record["scored"]

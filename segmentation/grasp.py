@@ -3,15 +3,19 @@
 For a task class ``c`` the dense outputs collapse to ``g_c = (p_c, n_c)``:
 
 * the mask ``{M_c > tau}`` (the class's own sigmoid map, so overlapping classes are kept);
-* the centroid ``u_c``: the mask pixel nearest the mean of the mask's pixel coordinates. The
-  plain mean can fall off a non-convex part (a mug's handle ring, scissor loops); the nearest
-  mask pixel always lies on the part and equals the mean for a convex, symmetric part;
+* the part: the connected component of the mask (8-connectivity: pixels touching at an edge or
+  a corner) with the largest probability mass, the sum of ``M_c`` over its pixels (ties: the
+  larger component, then the first in row-major order). A mask of several blobs (a real part
+  and texture false positives, Sec. 7.2) is not averaged into one point between them;
+* the centroid ``u_c``: the pixel of the part nearest the mean of the part's pixel coordinates.
+  The plain mean can fall off a non-convex part (a mug's handle ring, scissor loops); the
+  nearest pixel always lies on the part and equals the mean for a convex, symmetric part;
 * ``p_c = Z(u_c) K^-1 (u, v, 1)^T`` in the OpenCV camera frame (metres), with ``u`` the column
   and ``v`` the row of the pixel. Where ``Z(u_c)`` is a hole (0), the median of the valid depth
-  of mask pixels in a square window around ``u_c`` is used, the window growing from 3x3 up to
-  ``(2 max_radius + 1)^2``;
+  of the part's pixels in a square window around ``u_c`` is used, the window growing from 3x3
+  up to ``(2 max_radius + 1)^2``;
 * ``n_c = N(u_c)``, renormalised; where it is a 0 vector (an invalid target), the normalised
-  mean of the valid normals of mask pixels in the same growing window.
+  mean of the valid normals of the part's pixels in the same growing window.
 
 An empty mask gives a packet with ``found=False`` and a message saying why.
 
@@ -33,6 +37,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
 from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES, affordance_id
 from segmentation.config import DEFAULT_TAU
@@ -48,6 +53,8 @@ class GraspPacket:
     class_id: int
     found: bool
     mask_pixels: int
+    components: int = 0  # connected components of the mask (8-connectivity)
+    part_pixels: int = 0  # pixels of the component the packet is on
     pixel: tuple[int, int] | None = None  # (u, v) = (column, row)
     point: tuple[float, float, float] | None = None  # metres, OpenCV camera frame
     normal: tuple[float, float, float] | None = None  # unit, towards the camera
@@ -84,6 +91,37 @@ def mask_centroid(mask: np.ndarray) -> tuple[int, int]:
     d2 = (rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2
     k = int(np.argmin(d2))
     return int(cols[k]), int(rows[k])
+
+
+#: 8-connectivity: pixels touching at an edge or a corner belong to one component.
+CONNECTIVITY = np.ones((3, 3), dtype=bool)
+
+
+def mask_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """Component ids [H, W] (0 off the mask, 1.. in row-major order of first pixel) and count,
+    with 8-connectivity."""
+    labels, count = ndimage.label(np.asarray(mask, dtype=bool), structure=CONNECTIVITY)
+    return labels, int(count)
+
+
+def heaviest_component(mask: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, int]:
+    """The component of ``mask`` with the largest sum of ``weights`` over its pixels (ties: the
+    most pixels, then the lowest id) as a bool mask, and the number of components.
+
+    >>> mask = np.array([[1, 1, 0, 0, 1], [1, 1, 0, 0, 0]], bool)
+    >>> weights = np.array([[0.6, 0.6, 0, 0, 0.99], [0.6, 0.6, 0, 0, 0]])
+    >>> part, count = heaviest_component(mask, weights)
+    >>> part.astype(int).tolist(), count
+    ([[1, 1, 0, 0, 0], [1, 1, 0, 0, 0]], 2)
+    """
+    labels, count = mask_components(mask)
+    if count == 0:
+        raise ValueError("heaviest_component: the mask is empty")
+    ids = np.arange(1, count + 1)
+    mass = ndimage.sum_labels(np.asarray(weights, dtype=np.float64), labels, ids)
+    size = np.bincount(labels.ravel(), minlength=count + 1)[1:]
+    best = int(np.lexsort((-ids, size, mass))[-1]) + 1  # largest mass, then size, then first
+    return labels == best, count
 
 
 def _window(shape: tuple[int, int], u: int, v: int, r: int) -> tuple[slice, slice]:
@@ -176,7 +214,8 @@ def grasp_packet(
             message=f"no pixel of {name!r} above tau={tau:g} "
             f"(highest probability {float(channel.max()):.3f}); no grasp packet",
         )
-    u, v = mask_centroid(mask)
+    part, components = heaviest_component(mask, channel)
+    u, v = mask_centroid(part)
     notes = []
     point = z = source = None
     if depth is None or intrinsics is None:
@@ -185,7 +224,7 @@ def grasp_packet(
         depth = np.asarray(depth, dtype=np.float32)
         if depth.shape != shape:
             raise ValueError(f"depth: expected shape {list(shape)}, got {list(depth.shape)}")
-        z, source = robust_depth(depth, u, v, mask, max_radius)
+        z, source = robust_depth(depth, u, v, part, max_radius)
         if z is None:
             notes.append(f"no valid depth on the mask within {max_radius} px of the centroid")
         else:
@@ -195,7 +234,7 @@ def grasp_packet(
     if normals is None:
         notes.append("no normals given")
     else:
-        n = _normal_at(_as_hw3(normals, shape), u, v, mask, max_radius)
+        n = _normal_at(_as_hw3(normals, shape), u, v, part, max_radius)
         if n is None:
             notes.append(f"no valid normal on the mask within {max_radius} px of the centroid")
         else:
@@ -205,6 +244,8 @@ def grasp_packet(
         class_id,
         True,
         count,
+        components=components,
+        part_pixels=int(part.sum()),
         pixel=(u, v),
         point=None if point is None else tuple(float(x) for x in point),
         normal=normal,

@@ -13,11 +13,12 @@ tokens, its corners are the predicted centre and size scaled to the image's own 
 clipped to the image); only boxes scoring above ``box_threshold`` are kept. The box used is the
 highest-scoring one; between equal scores the largest box, then the first query. With no box
 (no detection, or a ground truth without labelled pixels) the image is left as it is (the whole
-image is taken as the object) and the warning is recorded. SAM gives one mask for the box
-(``multimask_output=False``, the SAM authors' choice for box prompts), upsampled by its
-processor to the image's size and thresholded at logit 0; an empty mask also leaves the image
-as it is, with a warning. Inside the mask the pixels are unchanged, outside they become
-``gray`` (128 in every channel by default).
+image is taken as the object) and the warning is recorded (``fallback`` ``"no-box"``). SAM gives
+one mask for the box (``multimask_output=False``, the SAM authors' choice for box prompts),
+upsampled by its processor to the image's size and thresholded at logit 0; an empty mask also
+leaves the image as it is, with a warning (``fallback`` ``"empty-mask"``). What an evaluation or
+a prediction does with such a frame is its ``isolation_fallback`` setting. Inside the mask the
+pixels are unchanged, outside they become ``gray`` (128 in every channel by default).
 
 Both models load offline like every checkpoint (:func:`affprobe.checkpoints.resolve_checkpoint`):
 a registry name (:data:`~segmentation.config.SEGMENTERS`, :data:`~segmentation.config.DETECTORS`),
@@ -57,6 +58,9 @@ from segmentation.data import UMDSegmentationDataset
 GENERIC_PROMPT = "a handheld tool. a utensil. an implement."
 #: Token threshold of the detector's post-processor; it only picks the phrase shown per box.
 TEXT_THRESHOLD = 0.25
+#: Why an isolation fell back to the whole image: no box to prompt SAM with, or SAM's mask for
+#: the box was empty.
+NO_BOX, EMPTY_MASK = "no-box", "empty-mask"
 #: Files fetched with ``allow_download`` (configs, tokenizer, safetensors weights).
 DOWNLOAD_PATTERNS = ("*.json", "*.txt", "*.safetensors")
 _PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
@@ -203,10 +207,12 @@ class Isolation:
     prompt: str | None = None
     detections: int = 0
     warning: str = ""
+    fallback: str | None = None  # with source "fallback": NO_BOX or EMPTY_MASK
 
     def record(self) -> dict[str, Any]:
         """What was done, without the arrays (for CSV and JSON outputs)."""
-        return {"regime": self.regime, "source": self.source, "prompt": self.prompt,
+        return {"regime": self.regime, "source": self.source, "fallback": self.fallback,
+                "prompt": self.prompt,
                 "box": None if self.box is None else [round(v, 3) for v in self.box],
                 "score": self.score, "detections": self.detections,
                 "mask_pixels": int(self.mask.sum()), "warning": self.warning}
@@ -249,19 +255,21 @@ class Isolator:
             missing = (f"Grounding DINO found no box scoring above "
                        f"{self.detector.box_threshold:g} for {prompt!r}")
         if box is None:
-            return self._unchanged(rgb, f"{missing}: the whole image is used", prompt,
+            return self._unchanged(rgb, NO_BOX, f"{missing}: the whole image is used", prompt,
                                    detections)
         mask = self.segmenter(rgb, box)
         if not mask.any():
-            return self._unchanged(rgb, "SAM's mask for the box is empty: the whole image is used",
+            return self._unchanged(rgb, EMPTY_MASK,
+                                   "SAM's mask for the box is empty: the whole image is used",
                                    prompt, detections, box, score)
         return Isolation(composite(rgb, mask, self.gray), mask, self.regime, source, box, score,
                          prompt, detections)
 
-    def _unchanged(self, rgb: np.ndarray, warning: str, prompt: str | None, detections: int,
-                   box: Box | None = None, score: float | None = None) -> Isolation:
+    def _unchanged(self, rgb: np.ndarray, reason: str, warning: str, prompt: str | None,
+                   detections: int, box: Box | None = None,
+                   score: float | None = None) -> Isolation:
         return Isolation(rgb.copy(), np.ones(rgb.shape[:2], bool), self.regime, "fallback", box,
-                         score, prompt, detections, warning)
+                         score, prompt, detections, warning, reason)
 
 
 def load_isolator(regime: str, config: IsolationConfig | None = None,

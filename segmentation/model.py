@@ -160,7 +160,7 @@ def build_model(config: ModelConfig) -> nn.Module:
     if config.arch == "dinov2-decoder":
         backbone = load_backbone(
             config.backbone, taps=tuple(config.taps), norm=config.tap_norm,
-            allow_download=config.allow_download,
+            allow_download=config.allow_download, allow_pickle=config.allow_pickle,
         )
         return AffordanceDecoderModel(backbone, config)
     if config.arch == "deeplabv3":

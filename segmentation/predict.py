@@ -14,7 +14,10 @@ are in the input image's coordinates and the 3-D points use the full image's int
 Cropping and resizing only change intrinsics, so the points are the same either way. Without
 depth a packet holds the 2-D contact point and the normal; its message says that the 3-D point
 needs depth. With ``isolation`` (``gdino-name``, ``gdino-generic``) the object is first
-composited onto gray (:mod:`segmentation.isolation`) and the network sees that image.
+composited onto gray (:mod:`segmentation.isolation`) and the network sees that image. Where the
+isolation falls back (no box, or an empty SAM mask), ``isolation_fallback="raw"`` predicts on the
+image as it is and ``"skip"`` does not predict: the result has no maps and no packets, and its
+``skipped`` says why (only its packets JSON is written).
 
 Example:
     >>> rgb = synth_root / "tools" / "cup_02" / "cup_02_00000001_rgb.jpg"
@@ -72,19 +75,24 @@ class PredictResult:
     """Packets, the full-frame prediction and the files written."""
 
     packets: list[GraspPacket]
-    prediction: Prediction
+    prediction: Prediction | None  # None when the image was skipped
     intrinsics: tuple[float, float, float, float]
     intrinsics_source: str
     files: dict[str, Path] = field(default_factory=dict)
     image: Path | None = None
     isolation: Any = None  # a segmentation.isolation.Isolation, or None
+    skipped: str | None = None  # why the image was not predicted (isolation_fallback "skip")
 
     def as_dict(self) -> dict[str, Any]:
-        x0, y0, side = self.prediction.window
+        window = None
+        if self.prediction is not None:
+            x0, y0, side = self.prediction.window
+            window = {"x0": x0, "y0": y0, "side": side}
         return {
             "image": None if self.image is None else str(self.image),
-            "fit": self.prediction.fit,
-            "window": {"x0": x0, "y0": y0, "side": side},
+            "skipped": self.skipped,
+            "fit": None if self.prediction is None else self.prediction.fit,
+            "window": window,
             "isolation": None if self.isolation is None else self.isolation.record(),
             "intrinsics": list(self.intrinsics),
             "intrinsics_source": self.intrinsics_source,
@@ -251,7 +259,9 @@ def iter_predictions(
     models load; earlier prediction outputs there are removed): per image ``<stem>_overlay.png``,
     ``<stem>_labels.png`` (Eq. 3 label ids, 8-bit), ``<stem>_packets.json`` and, isolated,
     ``<stem>_isolated.png``; ``contact_sheet_NN.png`` pages of ``sheet_rows`` images
-    (:mod:`segmentation.contact_sheet`); ``run.json`` (kind ``segment predict``).
+    (:mod:`segmentation.contact_sheet`); ``run.json`` (kind ``segment predict``). An image
+    skipped by ``isolation_fallback="skip"`` (its isolation fell back) gets only its
+    ``<stem>_packets.json`` and no contact-sheet row.
     """
     if settings.get("intrinsics") is not None:  # also an Intrinsics object or a 3x3 K
         settings["intrinsics"] = intrinsics_tuple(settings["intrinsics"])
@@ -294,6 +304,15 @@ def _predictions(checkpoint: str | os.PathLike[str], files: list[Path],
         for path in files:
             rgb = read_rgb(path)
             isolation = None if isolator is None else isolator(rgb, name=config.object_name)
+            skipped = _skipped(isolation, config.isolation_fallback)
+            if skipped:
+                result = PredictResult([], None, *_intrinsics(config, rgb.shape[:2]), image=path,
+                                       isolation=isolation, skipped=skipped)
+                if out is not None:
+                    result.files["packets"] = out / f"{path.stem}_packets.json"
+                    write_json(result.files["packets"], result.as_dict())
+                yield result
+                continue
             seen = rgb if isolation is None else isolation.image
             fit = resolve_fit(config.fit, rgb.shape[:2], frame_hw)
             prediction = predict_maps(model, seen, train_config.crop, train_config.size, device,
@@ -312,6 +331,14 @@ def _predictions(checkpoint: str | os.PathLike[str], files: list[Path],
             yield result
         if sheet is not None:
             sheet.close()
+
+
+def _skipped(isolation: Any, rule: str) -> str | None:
+    """Why an image is not predicted: its isolation fell back and ``rule`` is ``skip``."""
+    if isolation is None or isolation.source != "fallback" or rule != "skip":
+        return None
+    return (f"not predicted: isolation fell back ({isolation.fallback}: {isolation.warning}) and "
+            "--isolation-fallback is skip")
 
 
 def _intrinsics(config: PredictConfig,

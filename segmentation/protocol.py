@@ -1,15 +1,19 @@
 """The paper's segmentation protocol in one resumable call: ``segment run`` and ``segment demo``.
 
 ``run_protocol(ProtocolConfig(data=..., out=...))`` (the settings and their :func:`plan` are
-:mod:`segmentation.plan`'s) trains the paper's five runs (the decoder at seeds 41/42/43 with
-normals; ``--no-normals`` and the DeepLabV3 control at seed 42, Sec. 5-6), evaluates each on
-the test split (and, with ``isolation``, seed 42 under each isolation regime, Tab. 5), and
-writes the report: Tab. 1-5, Fig. 2-4 and ``REPORT.md``. Layout of ``out``::
+:mod:`segmentation.plan`'s) trains the paper's six runs (the decoder at seeds 41/42/43 with
+normals; at seed 42 ``--no-normals``, the ViT-S backbone and the DeepLabV3 control, Sec. 5-6),
+evaluates each on the test split (and, with ``isolation``, seed 42 under each isolation regime,
+Tab. 5), audits the depth-derived normals of ``data`` (Sec. 4.3), and writes the report:
+Tab. 1-5, the backbone ablation, the normals audit, Fig. 2-4 and ``REPORT.md``. Layout of
+``out``::
 
     out/run.json                kind "segment run": this ProtocolConfig and the plan
-    out/evaluated.json          which weights each finished evaluation scored
+    out/evaluated.json          which weights (SHA-256, epoch) and settings each finished
+                                evaluation scored, and the SHA-256 of its summary.json
+    out/normals-audit.json      the audit's settings and figures
     out/train/<name>/           a `segment train` run folder each: seed41, seed42, seed43,
-                                no-normals-seed42, deeplabv3-seed42
+                                no-normals-seed42, vit-s-seed42, deeplabv3-seed42
     out/eval/<name>/            a `segment eval` folder each (test split), and
                                 seed42-isolation-<regime>/ with isolation
     out/report/                 a `segment report` folder (or ``report_dir``)
@@ -18,8 +22,9 @@ Every setting is validated, and every training config with it, before anything i
 loaded. A rerun after a kill at any point resumes: finished trainings are skipped, a partial
 one continues from its last committed epoch (:mod:`segmentation.epochs`: the weights end
 bit-identical on CPU to an uninterrupted run's), finished evaluations of the same weights and
-settings are skipped and the report is written again, so the outputs equal an uninterrupted
-run's. A training folder holding a run of other settings is refused by name.
+settings are skipped, as is an audit recorded with the same settings, and the report is written
+again, so the outputs equal an uninterrupted run's. A training folder holding a run of other
+settings is refused by name.
 
 ``demo()`` runs the same protocol on synthetic scenes (rendered into the cache on first use)
 with the tiny random backbone on CPU; its trained runs stay in the cache
@@ -28,7 +33,9 @@ with the tiny random backbone on CPU; its trained runs stay in the cache
 Example:
     >>> config = demo_config()
     >>> [t.name for t in plan(config)[0]]
-    ['seed41', 'seed42', 'seed43', 'no-normals-seed42', 'deeplabv3-seed42']
+    ['seed41', 'seed42', 'seed43', 'no-normals-seed42', 'vit-s-seed42', 'deeplabv3-seed42']
+    >>> plan(config)[0][4].config.backbone
+    'tiny-small'
     >>> demo_run("seed42").relative_to(config.out).as_posix()
     'train/seed42'
     >>> run_protocol(ProtocolConfig(data="/data/umd", out="runs/paper"))  # doctest: +SKIP
@@ -41,20 +48,31 @@ import dataclasses
 import os
 from pathlib import Path
 
+from affprobe.errors import CorruptFileError
 from affprobe.io import cache_dir, read_json, sha256_json, write_json
 from affprobe.kinds import SEGMENT_RUN, SEGMENT_TRAIN
+from affprobe.records import require
 from affprobe.runfolder import folder_kind, mark_folder, output_folder, read_run_record
 from affprobe.synth import render_dataset
 from segmentation.config import EvalConfig, IsolationConfig, ReportConfig, TrainConfig, weights_file
 from segmentation.epochs import current
+from segmentation.eval_records import (
+    KEY_FIELDS,
+    check_recorded_summary,
+    evaluation_entry,
+    read_evaluated,
+)
 from segmentation.evaluate import evaluate_checkpoint
-from segmentation.plan import Evaluation, ProtocolConfig, Training, plan
+from segmentation.normals import audit_dataset
+from segmentation.plan import Evaluation, ProtocolConfig, Training, is_vit_s, plan
 from segmentation.report import write_report
 from segmentation.run_config import changed_settings, read_run_config
 from segmentation.trainer import train
 
 #: In ``out``: the weights and settings each finished evaluation scored (see :func:`_evaluate`).
 EVALUATED = "evaluated.json"
+#: In ``out``: the normals audit's settings and figures (see :func:`_audit`).
+AUDITED = "normals-audit.json"
 
 
 def _finished(training: Training) -> bool:
@@ -69,8 +87,9 @@ def _finished(training: Training) -> bool:
                          "another --out, or delete that folder to train it again")
     committed = current(folder)
     epochs = training.config.epochs
-    return (committed is not None and committed.epoch >= epochs
-            and info.get("epochs_done", 0) >= epochs)
+    done = require(info, "epochs_done", int, folder / "run.json", optional=True,
+                   interval="[0, inf)", fix=f"restore it, or delete {folder} to train it again")
+    return committed is not None and committed.epoch >= epochs and (done or 0) >= epochs
 
 
 def _train(training: Training, progress: bool) -> None:
@@ -89,23 +108,51 @@ def _weights_digest(evaluation: Evaluation) -> str:
 
 def _evaluate(evaluation: Evaluation, out: Path, data: str) -> None:
     """Evaluate unless the folder holds a finished evaluation of the same weights and settings
-    (recorded in ``evaluated.json`` once its ``summary.json`` is written)."""
+    whose ``summary.json`` is the one recorded (``evaluated.json``, written once the summary
+    is: the digests of the weights and settings, the epoch, the summary's SHA-256). An edited
+    ``summary.json`` is refused; weights that are not the committed epoch's are refused by
+    :func:`~segmentation.evaluate.evaluate_checkpoint` before it scores them."""
     record = out / EVALUATED
-    done = read_json(record, fix=f"delete it; {out}'s evaluations are then redone") \
-        if record.is_file() else {}
+    done = read_evaluated(record)
     settings = dataclasses.replace(evaluation.config, progress=True, device="cpu")
     if settings.isolation == "none":  # the isolation models play no part
         settings = dataclasses.replace(settings, isolator=IsolationConfig())
     key = {"weights": _weights_digest(evaluation), "config": sha256_json(settings)}
-    if (evaluation.folder / "summary.json").is_file() and done.get(evaluation.name) == key:
+    summary = evaluation.folder / "summary.json"
+    entry = done.get(evaluation.name)
+    if (summary.is_file() and entry is not None and "summary" in entry
+            and {k: entry[k] for k in KEY_FIELDS} == key):
+        check_recorded_summary(entry, summary, record)
         print(f"{evaluation.folder}: evaluated, skipped", flush=True)
         return
-    evaluate_checkpoint(evaluation.training.folder, data, evaluation.folder, evaluation.config)
-    write_json(record, {**done, evaluation.name: key})
+    result = evaluate_checkpoint(evaluation.training.folder, data, evaluation.folder,
+                                 evaluation.config)
+    if read_run_record(evaluation.folder).get("weights_sha256") != key["weights"]:  # changed
+        raise CorruptFileError(
+            f"{evaluation.training.folder / weights_file(evaluation.config.weights)}: changed "
+            f"while {evaluation.folder} was evaluated; run the same command again")
+    write_json(record, {**done, evaluation.name: evaluation_entry(key, result.summary, summary)})
+
+
+def _audit(config: ProtocolConfig, out: Path) -> dict:
+    """The normals audit of ``config.data``, unless ``normals-audit.json`` holds one of the same
+    data and settings; returns its figures."""
+    record = out / AUDITED
+    settings = dataclasses.replace(config.audit_config, progress=True)
+    key = sha256_json({"data": config.data, "audit": settings})
+    if record.is_file():
+        done = read_json(record, fix=f"delete it; the audit of {out} is then redone")
+        if done.get("key") == key:
+            print(f"{record}: audited, skipped", flush=True)
+            return done["result"]
+    result = audit_dataset(config.data, config.audit_config)
+    write_json(record, {"key": key, "data": config.data, "config": settings, "result": result})
+    return result
 
 
 def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Path:
-    """Train, evaluate and report (see the module docstring); return the path of REPORT.md.
+    """Train, evaluate, audit and report (see the module docstring); return the path of
+    REPORT.md.
 
     ``progress`` overrides ``config.progress``.
     """
@@ -122,17 +169,37 @@ def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Pat
             _train(training, config.progress)
         for evaluation in evaluations:
             _evaluate(evaluation, out, config.data)
-        plain = [e for e in evaluations if e.config.isolation == "none"]
-        runs: dict[str, list[Path]] = {}
-        for evaluation in plain:
-            runs.setdefault(evaluation.training.label, []).append(evaluation.folder)
-        written = write_report(
-            runs, config.report_folder,
-            trainings={label: [e.training.folder for e in plain if e.training.label == label]
-                       for label in runs},
-            isolation={e.config.isolation: e.folder for e in evaluations if e not in plain},
-            examples_from=plain[0].folder, config=config.report)
+        audit = _audit(config, out) if config.normals_audit else None
+        written = _report(config, trainings, evaluations, audit)
     return written["REPORT.md"]
+
+
+def _report(config: ProtocolConfig, trainings: list[Training], evaluations: list[Evaluation],
+            audit: dict | None) -> dict[str, Path]:
+    """The report of the protocol's evaluations: Tab. 2-4 of the plain ones but the ViT-S run's,
+    Tab. 5 of the isolated ones, the backbone ablation of the seed-42 and ViT-S runs, Tab. 1 of
+    every training."""
+    plain = [e for e in evaluations if e.config.isolation == "none" and not is_vit_s(e.training)]
+    runs: dict[str, list[Path]] = {}
+    for evaluation in plain:
+        runs.setdefault(evaluation.training.label, []).append(evaluation.folder)
+    trained: dict[str, list[Path]] = {}
+    for training in trainings:
+        trained.setdefault(training.label, []).append(training.folder)
+    backbones: dict[str, Path] = {}
+    for evaluation in evaluations:
+        if evaluation.name == f"seed{config.ablation_seed}":
+            backbones["vit-b"] = evaluation.folder
+        elif is_vit_s(evaluation.training) and evaluation.config.isolation == "none":
+            backbones["vit-s"] = evaluation.folder
+    return write_report(
+        runs, config.report_folder, trainings=trained,
+        isolation={e.config.isolation: e.folder for e in evaluations
+                   if e.config.isolation != "none"},
+        backbones=backbones if "vit-s" in backbones else None,
+        normals_audit=None if audit is None else {**audit,
+                                                  "normals_source": config.train.normals_source},
+        examples_from=plain[0].folder, config=config.report)
 
 
 # --- the demo -------------------------------------------------------------------------------
@@ -140,9 +207,9 @@ def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Pat
 #: The demo's scenes: every category, 2 instances (train / test) x 4 frames at 120 x 160.
 DEMO_SCENES = dict(instances_per_category=2, frames_per_instance=4, seed=0, height=120,
                    width=160)
-DEMO_NOTE = ("Demo: the protocol on synthetic scenes with a random tiny DINOv2 backbone "
-             "(hidden size 32) on CPU. It shows the pipeline end to end; its numbers say nothing "
-             "about DINOv2 or UMD.")
+DEMO_NOTE = ("Demo: the protocol on synthetic scenes with random tiny DINOv2 backbones "
+             "(hidden size 32; 16 for the ViT-S ablation) on CPU. It shows the pipeline end to "
+             "end; its numbers say nothing about DINOv2 or UMD.")
 
 
 def _scenes_root() -> Path:

@@ -87,3 +87,24 @@ PUBLISHED_TAB5: dict[str | None, PublishedRow] = {
     "gdino-generic": PublishedRow("SAM, Grounding DINO, generic prompt", "69.55", "78.64",
                                   "paper Tab. 5, seed 42"),
 }
+
+#: The backbone ablation of Sec. 6.3 by backbone role (``vit-b``: the main model's backbone,
+#: ``vit-s``: its ViT-S counterpart), both with normals at seed 42; F^w_beta is not printed.
+PUBLISHED_BACKBONE: dict[str, PublishedRow] = {
+    "vit-b": PublishedRow("Paper: ViT-B/14-reg", "80.18", "—",
+                          "paper Sec. 6.3: the seed-42 run with normals (\"82.92 Jaccard vs. "
+                          "80.18 with it\"; Tab. 2's 80.29 is the 3-seed mean)"),
+    "vit-s": PublishedRow("Paper: ViT-S/14-reg", "76.72", "—",
+                          "paper Sec. 6.3: \"Substituting ViT-S (5.2M params.) already matches "
+                          "M2F-AFF at 76.72 Jaccard, with ViT-B adding +3.5, concentrated in "
+                          "scoop and support classes\""),
+}
+#: Trained parameters as the paper prints them (Sec. 4.1 and 1: 5.6M with ViT-B; Sec. 6.3: 5.2M).
+PUBLISHED_PARAMETERS = {"vit-b": "5.6M", "vit-s": "5.2M"}
+
+#: The normals audit of Sec. 4.3: the raw-filtered consistency discrepancy, degrees.
+PUBLISHED_AUDIT = {"consistency_raw_deg": 19.2, "consistency_filtered_deg": 15.5}
+PUBLISHED_AUDIT_SOURCE = (
+    "paper Sec. 4.3: \"its raw-filtered consistency discrepancy is 19.2° unfiltered and 15.5° "
+    "after our filter\" (the 5-pixel median), over UMD's depth; Sec. 6.2 compares the 21.65° "
+    "model error with the 15.5°")

@@ -21,60 +21,94 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import types
 import typing
 from pathlib import Path
 from typing import Any
 
-from affprobe.errors import CorruptFileError
+from affprobe.io import existing_file
 from affprobe.kinds import SEGMENT_TRAIN
+from affprobe.records import require
 from affprobe.runfolder import RUN_FILE, read_run_record
-from segmentation.config import AugmentConfig, TrainConfig
+from segmentation.config import TrainConfig
 
 #: Settings an older ``run.json`` lacks, and the values such a run was trained with: raw taps,
 #: and the validation carve-out drawn with the run's own seed.
 _LEGACY = {"tap_norm": lambda data: False, "split_seed": lambda data: data.get("seed", 42)}
+#: What to do about a malformed ``run.json`` of a training run.
+_RESTORE = "restore the file from a copy, or train the run again"
 #: Fields that may differ when resuming (they do not change what is trained; ``out`` moves
 #: with the folder).
 RESUMABLE_CHANGES = ("out", "epochs", "num_workers", "device", "resume", "allow_download",
-                     "normals_cache", "curves")
+                     "allow_pickle", "normals_cache", "curves")
 
 
-def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a TrainConfig from its JSON form (lists back to tuples; unknown keys ignored;
-    a run recorded without a later setting gets the value it was trained with)."""
-    hints = typing.get_type_hints(TrainConfig)
-    data = {**{k: legacy(data) for k, legacy in _LEGACY.items() if k not in data}, **data}
+def _expected(hint: Any) -> tuple[tuple[type, ...], type | None]:
+    """The JSON types of a config field of type ``hint`` and, for a tuple, of its items:
+    ``tuple[int, ...] | None`` -> ``((list, NoneType), int)``."""
+    args = typing.get_args(hint)
+    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args
+    base = next(a for a in args if a is not type(None)) if optional else hint
+    if typing.get_origin(base) is tuple:
+        found: tuple[tuple[type, ...], type | None] = ((list,), typing.get_args(base)[0])
+    else:
+        found = ((dict,) if dataclasses.is_dataclass(base) else (base,), None)
+    return (found[0] + (type(None),) if optional else found[0]), found[1]
+
+
+def _checked(cls: type, record: dict[str, Any], keys: tuple[str, ...],
+             path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The known fields of the object at ``keys`` of ``record`` (read from ``path``) as values
+    of ``cls``'s fields, each checked for its type and interval (one line naming the field)."""
+    hints = typing.get_type_hints(cls)
+    data = require(record, keys, dict, path, fix=_RESTORE)
     values: dict[str, Any] = {}
-    for f in dataclasses.fields(TrainConfig):
+    for f in dataclasses.fields(cls):
         if f.name not in data:
             continue
-        value = data[f.name]
-        if f.name == "augmentation" and isinstance(value, dict):
-            value = AugmentConfig(**value)
-        elif isinstance(value, list) and "tuple" in str(hints[f.name]):
+        expected, each = _expected(hints[f.name])
+        value = require(record, (*keys, f.name), expected, path, fix=_RESTORE,
+                        interval=None if each else f.metadata.get("interval"))
+        if each is not None and value is not None:
+            require(record, (*keys, f.name), list, path, fix=_RESTORE, each=each,
+                    interval=f.metadata.get("interval"))
+        if dataclasses.is_dataclass(hints[f.name]):
+            value = hints[f.name](**_checked(hints[f.name], record, (*keys, f.name), path))
+        elif isinstance(value, list):
             value = tuple(value)
         values[f.name] = value
-    return TrainConfig(**values)
+    return values
+
+
+def config_from_dict(data: dict[str, Any],
+                     path: str | os.PathLike[str] = "the run's config") -> TrainConfig:
+    """Rebuild a TrainConfig from its JSON form (lists back to tuples; unknown keys ignored;
+    a run recorded without a later setting gets the value it was trained with). Every value
+    is checked for its field's type and range: a wrong one is one line naming ``path`` (the
+    ``run.json`` it came from) and the field (``config.lr``)."""
+    if not isinstance(data, dict):
+        require({"config": data}, "config", dict, path, fix=_RESTORE)
+    data = {**{k: legacy(data) for k, legacy in _LEGACY.items() if k not in data}, **data}
+    return TrainConfig(**_checked(TrainConfig, {"config": data}, ("config",), path))
 
 
 def read_run_config(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, dict[str, Any]]:
-    """The config of a training run folder and the whole ``run.json`` it came from."""
+    """The config of a training run folder and the whole ``run.json`` it came from (every
+    setting checked: :func:`config_from_dict`)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"run folder {run_dir} does not exist")
     info = read_run_record(run_dir)
     if info is None:
-        raise FileNotFoundError(f"{run_dir} is not a training run: missing {run_dir / 'run.json'}")
+        missing = f"{run_dir} is not a training run: missing {run_dir / RUN_FILE}"
+        existing_file(run_dir / RUN_FILE, missing, "the run's record, a JSON file")  # a folder?
+        raise FileNotFoundError(missing)
     if info.get("kind") != SEGMENT_TRAIN:
         made_by = f"was made by `{info['kind']}`" if info.get("kind") else "names no command"
         raise ValueError(f"{run_dir} is not a training run: its run.json {made_by}, not "
                          f"`{SEGMENT_TRAIN}`; pass a folder made by `{SEGMENT_TRAIN}`")
-    config = info.get("config")
-    try:
-        return config_from_dict(config), info
-    except (TypeError, AttributeError) as err:
-        raise CorruptFileError(f"{run_dir / 'run.json'}: its config is not a training config "
-                               f"({err}); restore the file") from None
+    return config_from_dict(require(info, "config", dict, run_dir / RUN_FILE, fix=_RESTORE),
+                            run_dir / RUN_FILE), info
 
 
 def changed_settings(stored: TrainConfig, config: TrainConfig) -> str:

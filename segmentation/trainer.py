@@ -72,7 +72,9 @@ from segmentation.epochs import (
     Committed,
     commit_epoch,
     current,
+    leftovers,
     publish,
+    remove_leftovers,
     tidy,
     verify,
 )
@@ -140,15 +142,16 @@ def _check_resume(config: TrainConfig, run_dir: Path) -> dict:
 
 
 def _open_run(config: TrainConfig, run_dir: Path) -> tuple[Committed | None, dict]:
-    """Check what the (locked) run folder holds against ``config.resume``; clear what a killed
-    run left and refresh the run's own files. Returns the committed epoch and the stored
-    ``run.json``."""
-    committed = tidy(run_dir)
+    """Check what the (locked) run folder holds against ``config.resume``; then, after every
+    check, clear what a killed run left and refresh the run's own files. Returns the committed
+    epoch and the stored ``run.json``."""
+    committed = current(run_dir)
     weights = committed is not None or (run_dir / LAST).exists()
     if weights and not config.resume:
         done = f"its epoch {committed.epoch} is saved" if committed else "trained weights"
         raise FileExistsError(f"{run_dir} already holds a run ({done}); pass --resume to "
                               "continue it or choose another --out")
+    _, stale = leftovers(run_dir)  # refuses a linked or foreign epochs/, a lost current.json
     previous = {}
     if config.resume and (run_dir / RUN_FILE).exists():
         previous = _check_resume(config, run_dir)
@@ -159,6 +162,8 @@ def _open_run(config: TrainConfig, run_dir: Path) -> tuple[Committed | None, dic
         print(f"{run_dir} holds no finished epoch: starting from the first", flush=True)
     if committed is not None:
         verify(run_dir, committed)
+    remove_leftovers(run_dir, stale)
+    if committed is not None:
         publish(run_dir, committed, config.curves)
     return committed, previous
 
@@ -191,6 +196,8 @@ def train(config: TrainConfig, progress: bool = True, stop_after: int | None = N
     ``resume=True``.
     """
     config.validate()
+    if stop_after is not None and (isinstance(stop_after, bool) or stop_after < 1):
+        raise ValueError(f"--stop-after: expected an epoch >= 1, got {stop_after}")
     run_dir = Path(config.out).expanduser()
     if config.resume and not run_dir.is_dir():
         raise FileNotFoundError(f"nothing to resume: {run_dir} does not exist")

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import option
+from affprobe.config import check_numbers, option
 from affprobe.device import DTYPES, check_device, check_dtype
 from probing.families import VISION_KINDS, default_conditions, default_pool
 from probing.flags import (
@@ -59,7 +59,8 @@ class ExtractConfig:
     images: str | None = option(
         None, metavar="DIR", help="a UMD-layout folder (default: the embedded synthetic set)"
     )
-    per_category: int = option(4, metavar="N", help="images picked per category")
+    per_category: int = option(4, metavar="N", help="images picked per category",
+                               interval="[1, inf)")
     image_transform: str | None = option(
         None, parse=parse_image_transform, metavar="NAME",
         help=f"resize each image before the processor sees it: {CHOICES_TEXT} "
@@ -101,6 +102,7 @@ class ExtractConfig:
 
     def validate(self) -> ExtractConfig:
         """Raise ``ValueError`` naming the first setting that cannot run; else ``self``."""
+        check_numbers(self)
         if not self.model:
             raise ValueError("no model given")
         if not self.out:
@@ -115,7 +117,6 @@ class ExtractConfig:
             check_image_transform(self.image_transform)
         if self.pool is not None:
             check_pool(self.pool)
-        at_least("per_category", self.per_category, 1)
         at_least("batch_size", self.batch_size, 1)
         at_least("threads", self.threads, 1)
         return self

@@ -95,7 +95,7 @@ class GenericEngine(EngineBase):
 
     def _load(self, path: str) -> Any:
         if self._image[0] != path:
-            image = apply_image_transform(open_rgb(path, exif=False), self.image_transform)
+            image = apply_image_transform(open_rgb(path), self.image_transform)
             self._image = (path, image)
         return self._image[1]
 

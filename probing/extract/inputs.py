@@ -9,7 +9,7 @@ pixels are checked once per run against the processor's own.
 Example:
     >>> from probing.samples import InputKey
     >>> image = str(tiny_images["bowl"][0])
-    >>> open_rgb(image, exif=False).size
+    >>> open_rgb(image).size
     (640, 480)
     >>> from probing.transforms import PRESETS
     >>> inputs = Inputs(tiny_loaded, {i.id: i for i in tiny_instructions}, PRESETS["native"])
@@ -90,7 +90,7 @@ class Inputs:
         """Process one image and split each of its inputs into the shared prefix and a suffix."""
         import torch
 
-        image = apply_image_transform(open_rgb(path, exif=False), self.image_transform)
+        image = apply_image_transform(open_rgb(path), self.image_transform)
         pixels = self.processor.image_processor(images=[image], return_tensors="pt")
         grid = pixels["image_grid_thw"]
         count = int(grid[0].prod()) // self.merge**2
@@ -135,4 +135,4 @@ class Inputs:
 def check_images(paths: Sequence[str | os.PathLike[str]]) -> None:
     """Open every image once, so a missing or corrupt file fails before any model loads."""
     for path in paths:
-        open_rgb(path, exif=False)  # pixels as stored: extraction applies no EXIF turn
+        open_rgb(path)

@@ -67,8 +67,9 @@ from probing.store import (
     INDEX_FILE,
     MANIFEST_FILE,
     Store,
-    file_record,
+    check_record,
     open_store,
+    seal_manifest,
     write_index,
     write_states,
 )
@@ -246,17 +247,25 @@ def _finish(run: _Run) -> None:
     manifest["templates"] = run.engine.templates(manifest["conditions"])
     manifest[FILES_KEY] = {name: files[name] for name in sorted(files)}
     manifest["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    write_json(out / MANIFEST_FILE, manifest)  # the store is complete from here on
+    write_json(out / MANIFEST_FILE, seal_manifest(manifest))  # the store is complete from here on
     shutil.rmtree(run.partial)
 
 
 def _kept_records(out: Path, conditions: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """The manifest entries of condition files a run keeps (computed if the manifest has none)."""
+    """The manifest entries of the condition files a run keeps, as the store's manifest records
+    them (:func:`~probing.extract.plan.check_existing` checked it whole: sealed, an entry for
+    each file); each file must still have its recorded size."""
     if not conditions:
         return {}
-    recorded = read_json(out / MANIFEST_FILE).get(FILES_KEY) or {}
-    names = [f"{c}.safetensors" for c in conditions]
-    return {name: recorded.get(name) or file_record(out / name) for name in names}
+    manifest_file = out / MANIFEST_FILE
+    recorded = read_json(manifest_file)[FILES_KEY]
+    kept = {}
+    for name in (f"{c}.safetensors" for c in conditions):
+        size = {"bytes": (out / name).stat().st_size}
+        check_record(out / name, size, recorded[name], manifest_file, "delete it and run the "
+                     "same `probe extract` again: it recomputes that condition alone")
+        kept[name] = recorded[name]
+    return kept
 
 
 def _run_units(

@@ -36,6 +36,7 @@ from affprobe.runfolder import remove_temporaries
 from affprobe.umd import image_set_hash
 from probing.extract.protocol import Engine, Unit
 from probing.models import LoadedModel
+from probing.record_checks import SEAL_KEY, check_types
 from probing.samples import (
     InputKey,
     Sample,
@@ -43,7 +44,13 @@ from probing.samples import (
     input_key,
     mismatch_map,
 )
-from probing.store import MANIFEST_FILE, memmap_states, read_metadata, write_states
+from probing.store import (
+    MANIFEST_FILE,
+    check_manifest,
+    memmap_states,
+    read_metadata,
+    write_states,
+)
 from probing.transforms import ImageTransform, canonical_record
 from prompts import prompt_set_hash
 
@@ -190,6 +197,30 @@ def _read_record(path: Path) -> dict[str, Any]:
     return record
 
 
+#: The JSON type of each entry of ``.partial/plan.json`` (:func:`plan_record`).
+PLAN_TYPES: dict[str, type] = {"manifest": dict, "conditions": list, "batch_size": int,
+                               "versions": dict, "plan_hash": str}
+
+
+def _read_plan(path: Path) -> dict[str, Any]:
+    """A partial run's plan, every entry of its JSON type (a malformed one is named)."""
+    fix = "delete the folder, or choose another --out"
+    plan = _read_record(path)
+    check_types(plan, PLAN_TYPES, path, fix=fix, required=tuple(PLAN_TYPES))
+    check_types(plan, {"templates": dict}, path, fix=fix, at=("manifest",))
+    return plan
+
+
+def _check_store_manifest(record: dict[str, Any], file: Path) -> None:
+    """A store's manifest is added to or resumed only when whole and sealed: what its files are
+    is read from it (:func:`probing.store.check_manifest`)."""
+    check_manifest(record, file)
+    if SEAL_KEY not in record:
+        raise ValueError(f"{file}: a store written without digests ({SEAL_KEY}); `probe extract` "
+                         "adds to or resumes only a store it wrote: choose another --out, or "
+                         "delete the folder")
+
+
 def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
     """Conditions already complete in ``out``; raises if ``out`` holds a store or a partial run
     that differs from this one (``out`` is a ``probe extract`` folder: see
@@ -199,8 +230,11 @@ def check_existing(out: Path, manifest: Mapping[str, Any]) -> list[str]:
     for file in (manifest_file, plan_file):
         if not file.exists():
             continue
-        record = _read_record(file)
-        record = record.get("manifest", record)
+        if file == manifest_file:
+            record = _read_record(file)
+            _check_store_manifest(record, file)
+        else:
+            record = _read_plan(file)["manifest"]
         # a store recording a renamed preset (psi0-post) holds the states of its current name
         record = {**record, "image_transform": canonical_record(record.get("image_transform"))}
         diffs = _differences(record, manifest, COMPATIBILITY_KEYS)
@@ -228,7 +262,7 @@ def remove_leftovers(out: Path, existing: Sequence[str]) -> None:
     if not partial.is_dir():
         return
     plan_file = partial / PLAN_FILE
-    planned = _read_record(plan_file).get("conditions") if plan_file.exists() else None
+    planned = _read_plan(plan_file)["conditions"] if plan_file.exists() else None
     if not isinstance(planned, list) or set(planned) <= set(existing):
         shutil.rmtree(partial)
     else:
@@ -239,7 +273,7 @@ def prepare_partial(partial: Path, plan: Mapping[str, Any], resume: bool) -> Non
     """Make ``partial`` hold chunks of exactly this ``plan`` (keeping them when resuming)."""
     plan_file = partial / PLAN_FILE
     if plan_file.exists() and resume:
-        old = _read_record(plan_file)
+        old = _read_plan(plan_file)
         diffs = _differences(old, plan, ("conditions", "batch_size", "plan_hash", "versions"))
         if diffs:
             raise ValueError(

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from affprobe.images import open_rgb
+from affprobe.images import open_rgb, to_rgb
 from probing.extract.early_exit import decoder_stack, run_to_layer
 from probing.extract.formats import prompt_format
 from probing.extract.generic import GenericEngine
@@ -47,9 +47,9 @@ _DROPPED = ("labels",)
 
 def _image(image: Any, transform: ImageTransform) -> Any:
     if isinstance(image, (str, os.PathLike)):
-        image = open_rgb(image, exif=False)
+        image = open_rgb(image)
     elif hasattr(image, "convert"):
-        image = image.convert("RGB")
+        image = to_rgb(image)
     else:
         raise TypeError(f"a query's image must be a path or a PIL image, got {type(image)}")
     return apply_image_transform(image, transform)

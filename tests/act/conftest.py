@@ -96,6 +96,26 @@ def biased_run(tmp_path_factory: pytest.TempPathFactory, seg_cache: Path,
 
 
 @pytest.fixture(scope="session")
+def shaded_run(tmp_path_factory, biased_run) -> Path:
+    """A decoder whose contain map is sigmoid(-0.4) = 0.40 on its window and whose grasp map is
+    sigmoid(-1) = 0.27: contain has a packet at tau 0.3, none at 0.5; grasp none at either."""
+    from segmentation.checkpoint import load_run, save_weights
+
+    run = biased_run("contain")
+    model, config = load_run(run, "cpu")
+    with torch.no_grad():
+        model.affordance_head.bias.fill_(-8.0)
+        model.affordance_head.bias[AFFORDANCE_IDS["contain"] - 1] = -0.4
+        model.affordance_head.bias[AFFORDANCE_IDS["grasp"] - 1] = -1.0
+    folder = tmp_path_factory.mktemp("shaded") / "run"
+    folder.mkdir()
+    for name in ("run.json",):
+        (folder / name).write_text((run / name).read_text())
+    save_weights(model, folder / "best.safetensors", config.arch)
+    return folder
+
+
+@pytest.fixture(scope="session")
 def act_store(tmp_path_factory: pytest.TempPathFactory, tiny_model_dir: Path,
               act_scenes: Path) -> Path:
     """The tiny VLA's ``full`` store of every phrasing of the knife's and the mug's pairs, each

@@ -9,6 +9,7 @@ packet of the same class on the same image.
 from __future__ import annotations
 
 import json
+from dataclasses import astuple
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,11 @@ from act import Actor, read_queries
 from act.cli import main
 from affprobe.taxonomy import AFFORDANCES
 from affprobe.umd import UMDDataset
+from segmentation.predict import default_intrinsics
+
+#: Kinect v1 scaled to the 80x64 scenes (what segment predict uses without intrinsics); the
+#: scenes are not 4:3, so act gives a 3-D point only with intrinsics given.
+KINECT_80X64 = ",".join(map(repr, astuple(default_intrinsics(64, 80))))
 
 
 def _frame(scenes: Path, category: str):
@@ -36,7 +42,10 @@ def test_hand_set_router_routes_as_set_and_the_packet_lands_on_its_mask(
         tiny_loaded, hand_router, biased_run, act_scenes):
     frame = _frame(act_scenes, "mug")
     actor = _actor(tiny_loaded, hand_router(tiny_loaded, "contain"), biased_run("contain"))
-    result = actor.act(frame.rgb_path, "Pour me some coffee.", frame.depth_path, top_k=2)
+    # The scenes are 80x64, not 4:3: a 3-D point needs intrinsics given (Kinect v1 scaled).
+    kinect = default_intrinsics(*UMDDataset(act_scenes).read_rgb(frame).shape[:2])
+    result = actor.act(frame.rgb_path, "Pour me some coffee.", frame.depth_path, top_k=2,
+                       intrinsics=kinect)
 
     expected = np.exp(np.where(np.array(AFFORDANCES) == "contain", 4.0, 0.0))
     expected /= expected.sum()
@@ -88,7 +97,8 @@ def test_act_answers_end_to_end_as_segment_predict(tmp_path, tiny_model_dir, act
     out = tmp_path / "act"
     argv = ["act", str(frame.rgb_path), "Slice the bread.", "--depth", str(frame.depth_path),
             "--vla", str(tiny_model_dir), "--router", str(tmp_path / "router"),
-            "--segmenter", str(seg_run), "--top-k", "3", "--tau", "0.0", "--out", str(out)]
+            "--segmenter", str(seg_run), "--top-k", "3", "--tau", "0.0", "--out", str(out),
+            "--intrinsics", KINECT_80X64]
     assert main(argv) == 0
     assert "Slice the bread." in capsys.readouterr().out
     answer = json.loads((out / "act.json").read_text())
@@ -126,7 +136,7 @@ def test_queries_file_gives_one_line_per_row_in_order_and_resumes(
         f"{i},{t},{d}\n" for i, t, d in rows))
     argv = ["act", "--queries", str(csv), "--vla", str(tiny_model_dir), "--router",
             str(tmp_path / "router"), "--segmenter", str(biased_run("grasp")), "--batch-size",
-            "2", "--out", str(tmp_path / "out")]
+            "2", "--out", str(tmp_path / "out"), "--intrinsics", KINECT_80X64]
     assert main(argv) == 0
     answers = tmp_path / "out" / "answers.jsonl"
     lines = answers.read_text().splitlines()
@@ -176,3 +186,35 @@ def test_a_segmenter_that_is_not_a_training_run_is_one_line(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "is not a training run" in err and "eval" in err
+
+
+@pytest.mark.slow
+def test_an_exif_turned_photo_reaches_the_vla_and_the_decoder_upright(
+        tmp_path, tiny_loaded, hand_router, seg_run, act_scenes):
+    """A photo stored sideways with EXIF Orientation 6 is answered as the upright array: the
+    router (VLA side) and the decoder see the same, upright pixels."""
+    from PIL import Image
+
+    frame = _frame(act_scenes, "mug")
+    upright = UMDDataset(act_scenes).read_rgb(frame)
+    stored = np.ascontiguousarray(np.rot90(upright, 1))  # what a camera held sideways writes
+    exif = Image.Exif()
+    exif[0x0112] = 6  # Orientation: turn 90 degrees clockwise to view
+    path = tmp_path / "turned.png"
+    Image.fromarray(stored).save(path, exif=exif)
+    coef = np.random.default_rng(0).normal(size=(len(AFFORDANCES), tiny_loaded.hidden_size))
+    router = hand_router(tiny_loaded, "contain",
+                         weights={"coef": coef, "intercept": np.zeros(len(AFFORDANCES))})
+    actor = _actor(tiny_loaded, router, seg_run)
+
+    def probabilities(result) -> np.ndarray:
+        return np.array(list(result.probabilities.values()))
+
+    from_file = actor.act(path, "Pour me some coffee.")
+    from_array = actor.act(upright, "Pour me some coffee.")
+    sideways = actor.act(stored, "Pour me some coffee.")
+    np.testing.assert_allclose(probabilities(from_file), probabilities(from_array), atol=1e-6)
+    np.testing.assert_allclose(from_file.prediction.probabilities,
+                               from_array.prediction.probabilities, atol=1e-6)
+    # The orientation matters to this router: the stored (sideways) pixels route otherwise.
+    assert np.abs(probabilities(from_file) - probabilities(sideways)).max() > 1e-3

@@ -16,16 +16,21 @@ import pytest
 
 from affprobe import faults
 from affprobe.cli_util import run_cli
-from affprobe.errors import FolderInUseError, FolderOwnershipError, one_line
-from affprobe.io import write_text
+from affprobe.errors import FolderInUseError, FolderOwnershipError, WrongPathError, one_line
+from affprobe.io import is_temporary, make_temporary, write_text
+from affprobe.kinds import PROBE_SWEEP, SEGMENT_EVAL
 from affprobe.runfolder import (
     LOCK_FILE,
     check_writable,
     folder_kind,
+    is_within,
     lock_folder,
     mark_folder,
     output_folder,
+    remove_within,
 )
+from probing.cli import main as probe
+from segmentation.cli import main as segment
 
 WRITE_THREE = textwrap.dedent(
     """
@@ -197,3 +202,84 @@ def test_forked_children_count_their_own_boundaries(tmp_path, forked) -> None:
     assert forked(_write_three, tmp_path, env={faults.ENV: "enospc@1"}) == 1
     assert forked(_write_three, tmp_path) == 0
     assert sorted(p.name for p in tmp_path.glob("*.txt")) == ["a.txt", "b.txt", "c.txt"]
+
+
+def _names(folder) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_cleanup_removes_only_affprobes_temporaries_and_follows_no_link(tmp_path) -> None:
+    out = tmp_path / "sweep"
+    with output_folder(out, PROBE_SWEEP) as folder:
+        mark_folder(folder, PROBE_SWEEP, {})
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("mine")
+    make_temporary(out / "results.csv").write_text("half")  # a killed write's file
+    (make_temporary(out / "epoch-0001", folder=True) / "w.bin").write_text("x")  # and folder
+    (out / ".draft.tmp").write_text("a user's")
+    (out / ".x.affprobe-1-abc.tmp").symlink_to(outside)  # a link named like ours: not ours
+    (out / "linked").symlink_to(outside, target_is_directory=True)
+    with output_folder(out, PROBE_SWEEP):
+        pass
+    assert _names(out) == [".affprobe.lock", ".draft.tmp", ".x.affprobe-1-abc.tmp", "linked",
+                           "run.json"]
+    assert _names(outside) == ["keep.txt"]
+    # Nothing below a symbolic link is inside the folder, nor is the link itself.
+    assert is_within(out / "run.json", out) and not is_within(out / "linked" / "keep.txt", out)
+    assert not remove_within(out / "linked" / "keep.txt", out)
+    assert not remove_within(out / "linked", out) and not remove_within(tmp_path / "x", out)
+    assert _names(outside) == ["keep.txt"] and (out / "linked").is_symlink()
+
+
+def test_a_folder_holding_only_a_users_tmp_file_is_refused_untouched(tmp_path, capsys) -> None:
+    drafts = tmp_path / "drafts"
+    drafts.mkdir()
+    (drafts / ".draft.tmp").write_text("mine")
+    code = probe(["sweep", "--store", str(tmp_path / "store"), "--out", str(drafts)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "not made by affprobe" in err
+    assert _names(drafts) == [".draft.tmp"] and (drafts / ".draft.tmp").read_text() == "mine"
+
+
+def test_the_lock_file_is_never_opened_through_a_link(tmp_path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / LOCK_FILE).symlink_to(victim)
+    with pytest.raises(WrongPathError, match=f"{folder / LOCK_FILE} is a symbolic link"), \
+            lock_folder(folder):
+        pass
+    assert victim.read_text() == "precious"
+
+
+def test_a_command_that_fails_before_writing_leaves_no_folder_it_made(tmp_path) -> None:
+    with pytest.raises(RuntimeError), output_folder(tmp_path / "a" / "b" / "eval", SEGMENT_EVAL):
+        raise RuntimeError("the model did not load")
+    assert _names(tmp_path) == []  # the parents it made go too
+    # The probe and act kinds keep the folder, holding its lock (affprobe.kinds).
+    with pytest.raises(RuntimeError), output_folder(tmp_path / "sweep", PROBE_SWEEP):
+        raise RuntimeError("the store did not verify")
+    assert _names(tmp_path / "sweep") == [LOCK_FILE]
+
+
+SYNTH = ["--instances-per-category", "1", "--frames-per-instance", "1", "--height", "24",
+         "--width", "32", "--categories", "knife,mug", "--no-progress"]
+
+
+def test_a_rerun_of_segment_synth_removes_what_killed_runs_left_and_nothing_else(tmp_path):
+    out = tmp_path / "set"
+    killed = subprocess.Popen([sys.executable, "-m", "segmentation.cli", "synth", "--out",
+                               str(out), *SYNTH], env={**os.environ, faults.ENV: "kill@2"})
+    assert killed.wait(120) == -signal.SIGKILL
+    (leftover,) = [p for p in tmp_path.iterdir()]
+    assert leftover.is_dir() and is_temporary(leftover, of="set")
+    user = tmp_path / ".set.mine.tmp"  # a user's folder that looks like a temporary
+    user.mkdir()
+    running = make_temporary(out, folder=True)  # a run still going (this process)
+    other = tmp_path / f".other.affprobe-{killed.pid}-k2j4.tmp"  # a dead run into another set
+    other.mkdir()
+    assert segment(["synth", "--out", str(out), *SYNTH]) == 0
+    assert _names(tmp_path) == sorted([user.name, running.name, other.name, "set"])
+    assert folder_kind(out) == "segment synth"

@@ -16,7 +16,7 @@ from affprobe.runfolder import LOCK_FILE
 from probing.config import ExtractConfig
 from probing.extract import extract_store
 from probing.samples import mismatch_map
-from probing.store import INDEX_COLUMNS
+from probing.store import INDEX_COLUMNS, seal_manifest
 
 CONDITIONS4 = ("full", "instruction_only", "image_only", "mismatched")
 TOLERANCE = 1e-5  # relative: max |ours - reference| / max |reference| per (sample, layer)
@@ -226,7 +226,8 @@ def test_adding_a_condition_keeps_the_existing_files(tmp_path, base_store, tiny_
     (out / "mismatched.safetensors").unlink()
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["conditions"] = ["full", "instruction_only", "image_only"]
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    del manifest["files"]["mismatched.safetensors"]  # the store of a run without mismatched,
+    (out / "manifest.json").write_text(json.dumps(seal_manifest(manifest)))  # sealed as one
     kept = {c: (out / f"{c}.safetensors").read_bytes() for c in manifest["conditions"]}
     store = extract(
         out, conditions=("mismatched",), images=images, instructions=instructions, batch_size=4

@@ -288,7 +288,7 @@ def test_a_complete_store_removes_its_leftovers_and_adds_only_the_new_condition(
     shutil.copytree(killed / PARTIAL_DIR, out / PARTIAL_DIR)
     for chunk in sorted((out / PARTIAL_DIR).glob("*.safetensors"))[::2]:
         chunk.unlink()
-    (out / ".index.csv.abc123.tmp").write_text("a killed write")
+    (out / ".index.csv.affprobe-4242-abc123.tmp").write_text("a killed write")
     before = {name: (out / name).stat().st_mtime_ns for name in DATA_FILES}
     extract(out, *fault_set)
     assert_clean_and_identical(out, ref)
@@ -380,11 +380,12 @@ def test_a_damaged_store_is_refused_by_name_before_any_probe(swept, tmp_path):
         assert ("truncated" if name == "truncated" else "SHA-256 differs") in line
         assert "probe extract" in line
         assert [p.name for p in (tmp_path / f"sweep-{name}").iterdir()] == [LOCK_FILE]
-    # A store from another tool (no digests in its manifest) still gets the structural check.
+    # A store from another tool (no digests in its manifest: neither the files' nor its own)
+    # still gets the structural check.
     foreign = tmp_path / "foreign"
     shutil.copytree(store, foreign)
     manifest = json.loads((foreign / "manifest.json").read_text())
-    del manifest["files"]
+    del manifest["files"], manifest["record_sha256"]
     (foreign / "manifest.json").write_text(json.dumps(manifest))
     os.truncate(foreign / "full.safetensors", 100_000)
     with pytest.raises(CorruptFileError, match=rf"{foreign}/full.safetensors holds 100000 bytes"):

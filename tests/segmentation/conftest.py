@@ -176,6 +176,22 @@ def tiny_sam(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
+@pytest.fixture(scope="session")
+def blind_sam(tiny_sam: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny SAM with its mask decoder's last upscaling layer zeroed: every mask logit is
+    exactly 0, so every box gets an empty mask (thresholded at logit > 0), as a real SAM can."""
+    from transformers import SamModel, SamProcessor
+
+    folder = tmp_path_factory.mktemp("blind-sam")
+    model = SamModel.from_pretrained(tiny_sam)
+    with torch.no_grad():
+        model.mask_decoder.upscale_conv2.weight.zero_()
+        model.mask_decoder.upscale_conv2.bias.zero_()
+    model.save_pretrained(folder)
+    SamProcessor.from_pretrained(tiny_sam).save_pretrained(folder)
+    return folder
+
+
 def _bert_vocab(path: Path, words: list[str]) -> Path:
     """A BERT vocabulary whose special ids are bert-base-uncased's: Grounding DINO hard-codes
     [CLS] 101, [SEP] 102, '.' 1012 and '?' 1029 to split the prompt into phrases."""

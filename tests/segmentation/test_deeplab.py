@@ -38,13 +38,14 @@ def test_deeplabv3_local_weights_load_exactly_and_nothing_is_downloaded(tmp_path
 
     class Config:
         deeplab_weights = str(tmp_path / "full.pth")
+        allow_pickle = True  # a .pth is a pickle: read only with --allow-pickle
 
     torch.manual_seed(2)
     loaded = build_deeplabv3(Config()).eval()
     torch.testing.assert_close(loaded(x)["logits"], source(x)["logits"])
     torch.manual_seed(3)
     backbone_only = build_deeplabv3(None)
-    assert backbone_only.load_local_weights(tmp_path / "backbone.pth") == []
+    assert backbone_only.load_local_weights(tmp_path / "backbone.pth", allow_pickle=True) == []
     for key, value in source.net.backbone.state_dict().items():
         torch.testing.assert_close(backbone_only.net.backbone.state_dict()[key], value)
     with pytest.raises(FileNotFoundError, match="does not exist"):

@@ -81,19 +81,20 @@ def test_a_folder_of_a_command_killed_while_marking_it_counts_as_empty(segment, 
     killed = tmp_path / "killed"
     killed.mkdir()
     (killed / LOCK_FILE).write_text("123\n")
-    (killed / ".run.json.k2j4.tmp").write_text('{"kind": "segm')
+    (killed / ".run.json.affprobe-4242-k2j4.tmp").write_text('{"kind": "segm')
     assert segment([*argv, str(killed), "--no-progress"])[0] == 0
     assert _listing(killed) == [LOCK_FILE, "per_class.csv", "per_class.md", "per_image.csv",
                                 "run.json", "summary.json"]
-    (killed / ".summary.json.x8.tmp").write_text("{")  # a later kill mid-write: removed on redo
+    # a later kill mid-write: removed on redo
+    (killed / ".summary.json.affprobe-4242-x8.tmp").write_text("{")
     assert segment([*argv, str(killed), "--no-progress"])[0] == 0
-    assert ".summary.json.x8.tmp" not in _listing(killed)
+    assert ".summary.json.affprobe-4242-x8.tmp" not in _listing(killed)
     mixed = tmp_path / "mixed"
     mixed.mkdir()
-    (mixed / ".run.json.k2j4.tmp").write_text("{")
+    (mixed / ".run.json.affprobe-4242-k2j4.tmp").write_text("{")
     (mixed / "notes.txt").write_text("mine")
     _one_line_error(segment([*argv, str(mixed)]), "not made by affprobe")
-    assert _listing(mixed) == [".run.json.k2j4.tmp", "notes.txt"]
+    assert _listing(mixed) == [".run.json.affprobe-4242-k2j4.tmp", "notes.txt"]
 
 
 def test_training_refuses_a_folder_that_holds_a_run(seg_run, synth_root, segment):

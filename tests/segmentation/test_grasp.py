@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from affprobe.taxonomy import AFFORDANCE_IDS
-from segmentation.grasp import grasp_packet, grasp_packets, mask_centroid
+from segmentation.grasp import grasp_packet, grasp_packets, heaviest_component, mask_centroid
 
 FX, FY, CX, CY = 525.0, 525.0, 40.0, 30.0
 H, W = 60, 80
@@ -97,6 +97,65 @@ def test_centroid_of_a_ring_lies_on_the_ring():
     rows, cols = np.nonzero(ring)
     best = np.min((rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2)
     assert (cv - rows.mean()) ** 2 + (cu - cols.mean()) ** 2 == pytest.approx(best)
+
+
+def test_a_small_confident_blob_outweighs_a_larger_faint_one():
+    # 5x5 at 0.99 (mass 24.75) and 6x6 at 0.51 (mass 18.36): the joint mean of the 61 pixels is
+    # nearer the larger blob, but the packet goes to the blob of the larger probability mass.
+    probs = np.full((7, H, W), 0.05, np.float32)
+    grasp = probs[AFFORDANCE_IDS["grasp"] - 1]
+    grasp[28:33, 8:13] = 0.99
+    grasp[27:33, 47:53] = 0.51
+    packet = grasp_packet(probs, "grasp")
+    u, v = packet.pixel
+    assert 8 <= u <= 12 and 28 <= v <= 32
+    assert (u, v) == (10, 30)  # the small blob's own centre
+    assert packet.components == 2 and packet.part_pixels == 25 and packet.mask_pixels == 61
+
+
+def test_false_positive_blobs_do_not_pull_the_point_off_the_part():
+    # The part (8x8 at 0.9, mass 57.6) and three texture false positives (6x6 at 0.9, mass
+    # 32.4 each): the joint mean lies nearest the middle false positive, the packet on the part.
+    depth, normals, n, d = plane_scene()
+    part = np.zeros((H, W), bool)
+    part[26:34, 5:13] = True
+    noise = np.zeros((H, W), bool)
+    for top in (5, 27, 49):
+        noise[top : top + 6, 60:66] = True
+    mask = part | noise
+    assert noise[tuple(reversed(mask_centroid(mask)))]  # the unweighted rule's pick
+    packet = grasp_packet(probs_with("grasp", mask), "grasp", depth=depth,
+                          intrinsics=(FX, FY, CX, CY), normals=normals)
+    u, v = packet.pixel
+    assert part[v, u] and abs(u - 8.5) <= 0.5 and abs(v - 29.5) <= 0.5
+    assert packet.components == 4 and packet.part_pixels == 64
+    assert abs(np.array(packet.point) @ n - d) < 1e-5
+
+
+def test_components_are_8_connected_and_ties_go_to_the_larger_then_the_first():
+    mask = np.zeros((H, W), bool)
+    mask[0:3, 0:3] = mask[3:6, 3:6] = True  # touching at one corner: one component
+    part, count = heaviest_component(mask, mask.astype(float))
+    assert count == 1 and part.sum() == 18
+    weights = np.zeros((H, W))
+    for (r, c, side), value in (((10, 10, 2), 1.0), ((20, 20, 4), 0.25), ((40, 40, 2), 1.0)):
+        weights[r : r + side, c : c + side] = value  # masses 4, 4 and 4; 4, 16 and 4 pixels
+    mask = weights > 0
+    part, count = heaviest_component(mask, weights)
+    assert count == 3 and part.sum() == 16 and part[20, 20]
+    mask[20:24, 20:24] = False
+    part, _ = heaviest_component(mask, weights)
+    assert part[10, 10] and not part[40, 40]
+
+
+def test_a_single_convex_blob_keeps_the_mean_snapped_to_the_mask():
+    v, u = np.mgrid[0:H, 0:W]
+    disk = np.hypot(u - 33.2, v - 21.7) <= 9
+    probs = probs_with("cut", disk)
+    probs[AFFORDANCE_IDS["cut"] - 1][disk] += np.linspace(0, 0.09, disk.sum())  # uneven mass
+    packet = grasp_packet(probs, "cut")
+    assert packet.pixel == mask_centroid(disk) and packet.components == 1
+    assert packet.part_pixels == packet.mask_pixels == disk.sum()
 
 
 def test_empty_mask_gives_a_clear_answer():

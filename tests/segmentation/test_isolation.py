@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -36,6 +37,8 @@ from segmentation.isolation import (
     object_prompt,
     oracle_box,
 )
+from segmentation.published import PUBLISHED_TAB5
+from segmentation.report import write_report
 
 #: The tiny SAM's processor: longest side to 64, padded to 64 x 64.
 SAM_SIDE = 64
@@ -280,3 +283,103 @@ def test_isolation_is_refused_for_label_png_folders(segment, tmp_path):
     code, _, err = segment(["eval", "--pred", str(tmp_path), "--gt", str(tmp_path),
                             "--isolation", "oracle"])
     assert code == 2 and err.count("\n") == 1 and "applies to checkpoint evaluations" in err
+
+
+# --- fallbacks: no box, an empty mask; scored raw or skipped (Tab. 5) ----------------------
+
+
+def test_each_fallback_records_its_reason(tiny_sam, blind_sam):
+    rgb = np.random.default_rng(5).integers(0, 256, (20, 24, 3), dtype=np.uint8)
+    label = np.zeros((20, 24), np.uint8)
+    label[4:12, 6:15] = 3
+    no_box = Isolator("oracle", Segmenter(str(tiny_sam)))(rgb, label=np.zeros((20, 24)))
+    assert no_box.fallback == "no-box" and no_box.record()["fallback"] == "no-box"
+    empty = Isolator("oracle", Segmenter(str(blind_sam)))(rgb, label=label)
+    assert empty.source == "fallback" and empty.fallback == "empty-mask"
+    assert empty.box == oracle_box(label) and empty.mask.all()
+    np.testing.assert_array_equal(empty.image, rgb)
+    assert "SAM's mask for the box is empty" in empty.warning
+    isolated = Isolator("oracle", Segmenter(str(tiny_sam)))(rgb, label=label)
+    assert isolated.source == "oracle" and isolated.fallback is None
+
+
+def _rows_by_image(result) -> dict[str, dict]:
+    """Per-image rows by image, NaN (a class absent from the ground truth) as None."""
+    def cell(value):
+        return None if isinstance(value, float) and math.isnan(value) else value
+
+    return {row["image"]: {k: cell(v) for k, v in row.items()} for row in result.per_image}
+
+
+@pytest.mark.slow
+def test_fallback_frames_are_scored_raw_or_skipped_and_counted_in_tab5(
+    eval_scenes, narrow_run, tiny_sam, tiny_gdino, blind_sam, tmp_path
+):
+    """Two test frames; Grounding DINO's threshold set between their best scores, so one frame
+    has a box and the other none. ``raw`` scores the box-less frame on its raw image (its row is
+    the plain evaluation's), ``skip`` leaves it out of every score and output but
+    isolation.csv; both count it, and Tab. 5 shows the counts and the rule."""
+    dataset = UMDSegmentationDataset(eval_scenes, "test", load_run(narrow_run)[1], augment=False)
+    names = [f"{f.instance}_{f.frame}" for f in dataset.frames]
+    detector = Detector(str(tiny_gdino), box_threshold=0.0)
+    best = [max(d.score for d in detector(dataset.umd.read_rgb(f), object_prompt(f.category)))
+            for f in dataset.frames]
+    assert best[0] != best[1]
+    kept, dropped = (names[0], names[1]) if best[0] > best[1] else (names[1], names[0])
+    isolator = IsolationConfig(segmenter=str(tiny_sam), detector=str(tiny_gdino),
+                               box_threshold=min(best))  # kept boxes score strictly above it
+    plain = evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / "plain", tau=0.0,
+                                progress=False)
+    results = {rule: evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / rule, tau=0.0,
+                                         isolation="gdino-name", isolator=isolator,
+                                         isolation_fallback=rule, progress=False)
+               for rule in ("raw", "skip")}
+    raw, skip = results["raw"], results["skip"]
+    assert raw.summary["isolation_frames"] == {"frames": 2, "no_box": 1, "empty_mask": 0,
+                                               "fallback": "raw", "scored": 2}
+    assert skip.summary["isolation_frames"] == {**raw.summary["isolation_frames"],
+                                                "fallback": "skip", "scored": 1}
+    assert raw.summary["images"] == 2 and skip.summary["images"] == 1
+    # raw: the box-less frame is the raw image, scored as in the plain evaluation
+    assert _rows_by_image(raw)[dropped] == _rows_by_image(plain)[dropped]
+    # skip: only the isolated frame is scored, exactly as under raw; nothing else of the other
+    assert list(_rows_by_image(skip)) == [kept]
+    assert _rows_by_image(skip)[kept] == _rows_by_image(raw)[kept]
+    assert [p.stem for p in (skip.out_dir / "pred").iterdir()] == [kept]
+    assert [p.stem for p in (skip.out_dir / "gt").iterdir()] == [kept]
+    assert not list((skip.out_dir / "examples").glob(f"{dropped}_*"))
+    rows = {row["image"]: row for row in csv.DictReader((skip.out_dir / "isolation.csv").open())}
+    assert (rows[kept]["fallback"], rows[kept]["scored"]) == ("", "True")
+    assert (rows[dropped]["fallback"], rows[dropped]["scored"]) == ("no-box", "False")
+    # SAM returning empty masks for every oracle box: raw is the plain evaluation, skip scores
+    # nothing (NaN scores, not an error).
+    blind = IsolationConfig(segmenter=str(blind_sam))
+    empty = {rule: evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / f"blind-{rule}",
+                                       tau=0.0, isolation="oracle", isolator=blind,
+                                       isolation_fallback=rule, progress=False)
+             for rule in ("raw", "skip")}
+    assert empty["raw"].summary["jaccard"] == plain.summary["jaccard"]
+    assert empty["skip"].summary["isolation_frames"] == {
+        "frames": 2, "no_box": 0, "empty_mask": 2, "fallback": "skip", "scored": 0}
+    assert empty["skip"].summary["images"] == 0 and math.isnan(empty["skip"].summary["jaccard"])
+    # Tab. 5: frames scored and the fallbacks per row, the rule under the table.
+    written = write_report({"Ours": [tmp_path / "plain"]}, tmp_path / "report",
+                           isolation={"gdino-name": tmp_path / "skip",
+                                      "oracle": tmp_path / "blind-skip"})
+    table = list(csv.reader(written["tab5_isolation.csv"].open()))
+    assert table[0][3:6] == ["Frames scored", "No box", "Empty mask"]
+    assert table[1][3:6] == ["2", "—", "—"]
+    assert table[2][0] == PUBLISHED_TAB5["gdino-name"].method
+    assert table[2][1:6] == [f"{skip.summary['jaccard']:.2f}", f"{skip.summary['fbeta']:.2f}",
+                             "1 of 2", "1", "0"]
+    assert table[3][1:6] == ["—", "—", "0 of 2", "0", "2"]
+    notes = written["REPORT.md"].read_text().split("**Tab. 5")[1]
+    assert "fallback: isolation falls back where it finds no box" in notes
+    assert "skip: a frame whose isolation fell back is left out of that regime's scores" in notes
+    assert "raw: a frame" not in notes
+    raw_report = write_report({"Ours": [tmp_path / "plain"]}, tmp_path / "report-raw",
+                              isolation={"gdino-name": tmp_path / "raw"})
+    raw_table = list(csv.reader(raw_report["tab5_isolation.csv"].open()))
+    assert raw_table[2][3:6] == ["2 of 2", "1", "0"]
+    assert "raw: a frame whose isolation fell back is scored on its raw image" in \
+        raw_report["REPORT.md"].read_text()

@@ -206,6 +206,37 @@ def test_segment_predict_isolates_the_object_before_the_network(
     assert json.loads((out / "run.json").read_text())["isolation"]["regime"] == "gdino-generic"
 
 
+@pytest.mark.slow
+def test_isolation_fallback_skip_predicts_only_the_images_that_were_isolated(
+    narrow_run, odd_images, tiny_sam, tiny_gdino, segment, tmp_path
+):
+    images = [odd_images / "tall.png", odd_images / "wide.jpg"]
+    detector = Detector(str(tiny_gdino), box_threshold=0.0)
+    best = [max(d.score for d in detector(read_rgb(path), GENERIC_PROMPT)) for path in images]
+    assert best[0] != best[1]
+    kept, dropped = (images[0], images[1]) if best[0] > best[1] else (images[1], images[0])
+    shown = {}
+    for rule in ("raw", "skip"):
+        code, stdout, err = segment(
+            ["predict", *map(str, images), "--checkpoint", str(narrow_run), "--isolation",
+             "gdino-generic", "--segmenter", str(tiny_sam), "--detector", str(tiny_gdino),
+             "--box-threshold", repr(min(best)), "--isolation-fallback", rule, "--tau", "0",
+             "--out", str(tmp_path / rule)])
+        assert code == 0, err
+        shown[rule] = {Path(r["image"]).name: r for r in json.loads(stdout)["images"]}
+    raw, skip = shown["raw"], shown["skip"]
+    assert raw[dropped.name]["isolation"]["fallback"] == "no-box"
+    assert raw[dropped.name]["skipped"] is None and raw[dropped.name]["packets"]
+    assert skip[kept.name] == {**raw[kept.name], "files": skip[kept.name]["files"]}
+    assert skip[dropped.name]["packets"] == [] and skip[dropped.name]["window"] is None
+    assert skip[dropped.name]["skipped"].startswith("not predicted: isolation fell back (no-box")
+    assert sorted(p.name for p in (tmp_path / "skip").glob(f"{dropped.stem}_*")) == [
+        f"{dropped.stem}_packets.json"]
+    assert json.loads((tmp_path / "skip" / f"{dropped.stem}_packets.json").read_text()) == \
+        skip[dropped.name]
+    assert (tmp_path / "skip" / f"{kept.stem}_overlay.png").is_file()
+
+
 def test_read_image_turns_a_photo_upright_by_its_exif_orientation(tmp_path):
     rgb = np.random.default_rng(1).integers(0, 256, (20, 30, 3), dtype=np.uint8)
     exif = Image.Exif()

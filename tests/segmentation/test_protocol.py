@@ -1,10 +1,11 @@
-"""`segment run`: the paper's five trainings, their evaluations and every table and figure from
-one command; a kill at write boundaries of a training, an evaluation and the report, then the
-same command again, ends with the uninterrupted run's outputs (weights bit for bit on CPU).
+"""`segment run`: the paper's six trainings, their evaluations, the normals audit and every
+table and figure from one command; a kill at write boundaries of a training, an evaluation, the
+audit and the report, then the same command again, ends with the uninterrupted run's outputs
+(weights bit for bit on CPU).
 
-The protocol runs on the smallest settings that keep its structure: the tiny backbone under a
-narrow decoder at 28 px, 2 epochs for the decoder runs (so a kill can fall between two epochs of
-one training) and 1 for the DeepLabV3 control.
+The protocol runs on the smallest settings that keep its structure: the tiny backbone (and its
+ViT-S counterpart, tiny-small) under a narrow decoder at 28 px, 2 epochs for the decoder runs
+(so a kill can fall between two epochs of one training) and 1 for the DeepLabV3 control.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ from affprobe.device import torch_threads
 from segmentation.cli import main
 from segmentation.config import REGIMES
 from segmentation.epochs import BEST, LAST, METRICS
+from segmentation.normals import audit_dataset
 from segmentation.plan import ProtocolConfig, plan
-from segmentation.published import PUBLISHED_TAB5
+from segmentation.published import PUBLISHED_AUDIT_SOURCE, PUBLISHED_BACKBONE, PUBLISHED_TAB5
 from segmentation.report import write_report
 
 pytestmark = pytest.mark.slow
@@ -38,10 +40,14 @@ SETTINGS = ["--backbone", "tiny", "--detail-channels", "4,4,4,4", "--proj-channe
             "--batch-size", "4", "--lr", "0.01", "--warmup-epochs", "1", "--num-workers", "0",
             "--normals-source", "file", "--normals-cache", "none", "--no-curves",
             "--device", "cpu", "--examples", "2", "--no-progress"]
-TRAININGS = ["seed41", "seed42", "seed43", "no-normals-seed42", "deeplabv3-seed42"]
+TRAININGS = ["seed41", "seed42", "seed43", "no-normals-seed42", "vit-s-seed42",
+             "deeplabv3-seed42"]
 REPORT_FILES = [f"{stem}.{kind}" for stem in ("tab1_settings", "tab2_main", "tab3_per_class",
-                                              "tab4_normals") for kind in ("csv", "md", "tex")]
+                                              "tab4_normals", "normals_audit")
+                for kind in ("csv", "md", "tex")]
 REPORT_FILES += ["REPORT.md", "fig2_curves.png", "fig3_per_class.png", "fig4_examples.png"]
+#: Written only with the ablations (the ViT-S run).
+ABLATION_FILES = [f"backbone_ablation.{kind}" for kind in ("csv", "md", "tex")]
 
 
 def _argv(data: Path, out: Path, *extra: str) -> list[str]:
@@ -101,12 +107,15 @@ def test_one_command_trains_evaluates_and_reports_the_paper_protocol(reference):
     assert sorted(p.name for p in (out / "train").iterdir()) == sorted(TRAININGS)
     assert sorted(p.name for p in (out / "eval").iterdir()) == sorted(TRAININGS)
     assert sorted(p.name for p in (out / "report").iterdir() if not p.name.startswith(".")) \
-        == sorted([*REPORT_FILES, "run.json"])
+        == sorted([*REPORT_FILES, *ABLATION_FILES, "run.json"])
     records = {name: json.loads((out / "train" / name / "run.json").read_text())
                for name in TRAININGS}
     seeds = {name: r["config"]["seed"] for name, r in records.items()}
     assert seeds == {"seed41": 41, "seed42": 42, "seed43": 43, "no-normals-seed42": 42,
-                     "deeplabv3-seed42": 42}
+                     "vit-s-seed42": 42, "deeplabv3-seed42": 42}
+    assert {name: r["config"]["backbone"] for name, r in records.items()
+            if name != "deeplabv3-seed42"} == {**dict.fromkeys(TRAININGS[:4], "tiny"),
+                                               "vit-s-seed42": "tiny-small"}
     assert records["no-normals-seed42"]["config"]["no_normals"]
     assert records["deeplabv3-seed42"]["config"]["arch"] == "deeplabv3"
     assert records["deeplabv3-seed42"]["epochs_done"] == 1 and records["seed41"]["epochs_done"] == 2
@@ -123,11 +132,50 @@ def test_one_command_trains_evaluates_and_reports_the_paper_protocol(reference):
     assert tab2[-1][0] == "DeepLabV3 control (random init)"
     tab1 = list(csv.reader((out / "report" / "tab1_settings.csv").open()))
     assert tab1[0][1:] == [f"Ours (multi-task, w/ normals), seed {s}" for s in (41, 42, 43)] + [
-        "Ours (multi-task, w/o normals), seed 42", "DeepLabV3 control (random init), seed 42"]
+        "Ours (multi-task, w/o normals), seed 42", "Ours (multi-task, w/ normals, ViT-S), seed 42",
+        "DeepLabV3 control (random init), seed 42"]
     assert dict((row[0], row[-1]) for row in tab1[1:])["Batch / epochs"] == "4 / 1"
     for heading in ("Tab. 1", "Tab. 2", "Tab. 3", "Tab. 4", "fig2_curves.png",
-                    "fig3_per_class.png", "fig4_examples.png", "random init: a DeepLabV3"):
+                    "fig3_per_class.png", "fig4_examples.png", "random init: a DeepLabV3",
+                    "Sec. 6.3 style: backbone ablation", "Sec. 4.3 style: audit of the"):
         assert heading in report, heading
+    # The ViT-S run is the ablation's own table, not a row of Tab. 2.
+    assert [row[0] for row in tab2[-3:]] == ["Ours (multi-task, w/ normals) (3 runs)",
+                                             "Ours (multi-task, w/o normals)",
+                                             "DeepLabV3 control (random init)"]
+
+
+def test_the_backbone_ablation_and_the_normals_audit_are_reported_beside_the_paper(
+        reference, scenes):
+    out = reference
+    rows = list(csv.reader((out / "report" / "backbone_ablation.csv").open()))
+    assert rows[0] == ["Backbone", "Jaccard", "F^w_beta x100", "scoop", "support", "Normals err.",
+                       "Trained parameters", "Paper: Jaccard", "Paper: parameters"]
+    measured = {}
+    for row, name, backbone, paper in ((rows[1], "seed42", "tiny", PUBLISHED_BACKBONE["vit-b"]),
+                                       (rows[2], "vit-s-seed42", "tiny-small",
+                                        PUBLISHED_BACKBONE["vit-s"])):
+        summary = json.loads((out / "eval" / name / "summary.json").read_text())
+        trained = json.loads((out / "train" / name / "run.json").read_text())
+        values = [summary["jaccard"], summary["fbeta"], summary["per_class"]["scoop"]["jaccard"],
+                  summary["per_class"]["support"]["jaccard"], summary["normals"]["model"]["mean"]]
+        measured[name] = values
+        assert row[0].endswith(f": {backbone})")
+        assert row[1:6] == [f"{v:.2f}" for v in values[:4]] + [f"{values[4]:.2f}°"]
+        assert row[6:] == [f"{trained['trained_parameters']:,}", paper.jaccard,
+                           {"seed42": "5.6M", "vit-s-seed42": "5.2M"}[name]]
+    assert rows[3][0] == "ViT-B minus ViT-S" and rows[3][-2] == "+3.46"
+    assert rows[3][1] == f"{measured['seed42'][0] - measured['vit-s-seed42'][0]:+.2f}"
+    audit = audit_dataset(scenes, progress=False)  # the defaults: 50 training frames, median 5
+    assert json.loads((out / "normals-audit.json").read_text())["result"] == audit
+    rows = list(csv.reader((out / "report" / "normals_audit.csv").open()))
+    assert rows[1][1:] == [f"{audit['consistency_raw_deg']:.2f}°", "19.2°"]
+    assert rows[2][1:] == [f"{audit['consistency_filtered_deg']:.2f}°", "15.5°"]
+    assert rows[3][1:] == [f"{audit['raw_vs_filtered_deg']:.2f}°", "—"]
+    assert [row[1] for row in rows[4:]] == [f"{audit[k]:.2f}°" for k in ("error_raw_deg",
+                                                                        "error_filtered_deg")]
+    report = (out / "report" / "REPORT.md").read_text()
+    assert PUBLISHED_AUDIT_SOURCE in report and PUBLISHED_BACKBONE["vit-s"].source in report
 
 
 #: Where the chain of runs below is killed, one kill per run, each just before that write.
@@ -136,6 +184,7 @@ KILLS = [
     "train/seed42/last.safetensors",    # an epoch committed, the run folder not yet refreshed
     "eval/seed41/summary.json",         # the last write of an evaluation
     "evaluated.json",                   # an evaluation done, not yet recorded
+    "normals-audit.json",               # the audit done, not yet recorded
     "report/tab3_per_class.csv",        # inside the report
 ]
 
@@ -161,6 +210,8 @@ def test_kills_anywhere_then_the_same_command_give_the_uninterrupted_outputs(
     uninterrupted = write_report(
         {"Ours (multi-task, w/ normals)": [reference / "eval" / s for s in seeds]},
         tmp_path / "report", examples_from=reference / "eval" / "seed41",
+        normals_audit={**json.loads((reference / "normals-audit.json").read_text())["result"],
+                       "normals_source": "file"},  # what the runs trained on (SETTINGS)
         config=ProtocolConfig().report)["REPORT.md"].parent
     assert report_outputs(out / "report") == report_outputs(uninterrupted)
 
@@ -174,11 +225,12 @@ def test_isolation_added_later_evaluates_the_seed42_run_per_regime_into_tab5(
     code, stdout, _ = segment(_argv(scenes, out, "--isolation", ",".join(REGIMES),
                                     "--segmenter", str(tiny_sam), "--detector", str(tiny_gdino)))
     assert code == 0
-    assert stdout.count("trained, skipped") == 5 and stdout.count("evaluated, skipped") == 5
+    assert stdout.count("trained, skipped") == 6 and stdout.count("evaluated, skipped") == 6
+    assert stdout.count("audited, skipped") == 1
     rows = list(csv.reader((out / "report" / "tab5_isolation.csv").open()))
     tab2 = list(csv.reader((out / "report" / "tab2_main.csv").open()))
-    assert rows[1] == [PUBLISHED_TAB5[None].method, *tab2[-3][1:], PUBLISHED_TAB5[None].jaccard,
-                       PUBLISHED_TAB5[None].fbeta]
+    assert rows[1] == [PUBLISHED_TAB5[None].method, *tab2[-3][1:], "10", "—", "—",
+                       PUBLISHED_TAB5[None].jaccard, PUBLISHED_TAB5[None].fbeta]
     weights = json.loads((out / "evaluated.json").read_text())
     for row, regime in zip(rows[2:], REGIMES, strict=True):
         summary = json.loads((out / "eval" / f"seed42-isolation-{regime}" / "summary.json")
@@ -187,9 +239,29 @@ def test_isolation_added_later_evaluates_the_seed42_run_per_regime_into_tab5(
         assert summary["checkpoint"] == str(out / "train" / "seed42")
         assert weights[f"seed42-isolation-{regime}"]["weights"] == weights["seed42"]["weights"]
         published = PUBLISHED_TAB5[regime]
+        counts = summary["isolation_frames"]
+        assert counts["fallback"] == "raw" and counts["scored"] == counts["frames"] == 10
         assert row == [published.method, f"{summary['jaccard']:.2f}", f"{summary['fbeta']:.2f}",
+                       "10 of 10", str(counts["no_box"]), str(counts["empty_mask"]),
                        published.jaccard, published.fbeta]
     assert "**Tab. 5 style: object isolation" in (out / "report" / "REPORT.md").read_text()
+
+
+def test_isolation_fallback_skip_reaches_the_isolated_evaluations_only(
+        reference, scenes, blind_sam, segment, tmp_path):
+    """``--isolation-fallback skip`` with a SAM whose every mask is empty: the oracle
+    evaluation scores no frame and says so in Tab. 5; the plain evaluations are not redone."""
+    out = tmp_path / "run"
+    shutil.copytree(reference, out, copy_function=os.link)
+    code, stdout, _ = segment(_argv(scenes, out, "--isolation", "oracle", "--segmenter",
+                                    str(blind_sam), "--isolation-fallback", "skip"))
+    assert code == 0 and stdout.count("evaluated, skipped") == 6
+    summary = json.loads((out / "eval" / "seed42-isolation-oracle" / "summary.json").read_text())
+    assert summary["isolation_frames"] == {"frames": 10, "no_box": 0, "empty_mask": 10,
+                                           "fallback": "skip", "scored": 0}
+    row = list(csv.reader((out / "report" / "tab5_isolation.csv").open()))[2]
+    assert row[1:6] == ["—", "—", "0 of 10", "0", "10"]
+    assert "skip: a frame whose isolation fell back" in (out / "report" / "REPORT.md").read_text()
 
 
 def test_settings_are_checked_before_anything_is_written(scenes, segment, tmp_path):
@@ -199,6 +271,18 @@ def test_settings_are_checked_before_anything_is_written(scenes, segment, tmp_pa
     assert code == 2 and "size 30 is not divisible by the backbone patch size 14" in err
     code, _, err = segment(_argv(scenes, tmp_path / "c", "--deeplab-weights", "/no/such.pth"))
     assert code == 2 and "DeepLabV3 weights file /no/such.pth does not exist" in err
+    refused = {
+        "DINOv2 backbone of the ViT-S ablation": ["--vit-s-backbone", "nobody/no-such-dinov2"],
+        "is the main model's --backbone": ["--vit-s-backbone", "tiny"],
+        "limit must be >= 0, got -1": ["--audit-limit", "-1"],
+    }
+    for needle, extra in refused.items():
+        code, _, err = segment(_argv(scenes, tmp_path / "d", *extra))
+        assert code == 2 and needle in err and err.count("\n") == 1, err
+    code, _, err = segment(_argv(scenes, tmp_path / "e", "--backbone", str(tmp_path)))
+    assert code == 2 and "give it with --vit-s-backbone NAME, or leave the ablation out" in err
     assert not list(tmp_path.iterdir())
     config = ProtocolConfig(data=str(scenes), out=str(tmp_path), seeds=(1,), skip_ablations=True)
     assert [t.name for t in plan(config)[0]] == ["seed1"]
+    config = ProtocolConfig(data=str(scenes), out=str(tmp_path), vit_s=False)
+    assert "vit-s-seed42" not in [t.name for t in plan(config)[0]]

@@ -160,3 +160,50 @@ def test_a_deeplabv3_control_from_random_weights_is_labelled_so_in_every_table_a
         assert (RANDOM_INIT_NOTE in tab2.notes) == labelled == (RANDOM_INIT_NOTE in tab3.notes)
         if labelled:  # Fig. 3's legend
             assert plot_per_class(groups).axes[0].get_legend_handles_labels()[1][0] == label
+
+
+@pytest.mark.slow
+def test_segment_report_takes_the_backbone_ablation_and_the_normals_audit(
+        eval_scenes, narrow_run, make_run, segment, tmp_path):
+    """The two tables `segment run` writes, from separately made folders and files: the
+    ablation's rows from the evaluations and the runs they scored, the audit's from the JSON of
+    `segment normals-audit --out`, each beside the paper's figures with its source."""
+    small = make_run(tmp_path / "small", eval_scenes, backbone="tiny-small")
+    folders = {}
+    for role, run in (("vit-b", narrow_run), ("vit-s", small)):
+        folders[role] = evaluate_checkpoint(run, eval_scenes, tmp_path / role, tau=0.0,
+                                            progress=False).out_dir
+    code, _, err = segment(["normals-audit", "--data", str(eval_scenes), "--split", "all",
+                            "--out", str(tmp_path / "audit.json"), "--no-progress"])
+    assert code == 0, err
+    audit = json.loads((tmp_path / "audit.json").read_text())
+    code, _, err = segment(["report", "--run", f"ours={folders['vit-b']}", "--out",
+                            str(tmp_path / "rep"), "--backbone-ablation",
+                            f"vit-b={folders['vit-b']}", "--backbone-ablation",
+                            f"vit-s={folders['vit-s']}", "--normals-audit",
+                            str(tmp_path / "audit.json")])
+    assert code == 0, err
+    rows = list(csv.reader((tmp_path / "rep" / "backbone_ablation.csv").open()))
+    summaries = {role: json.loads((folder / "summary.json").read_text())
+                 for role, folder in folders.items()}
+    params = {role: json.loads((run / "run.json").read_text()).get("trained_parameters")
+              for role, run in (("vit-b", narrow_run), ("vit-s", small))}
+    for row, role, backbone in ((rows[1], "vit-b", "tiny"), (rows[2], "vit-s", "tiny-small")):
+        assert row[0].endswith(f": {backbone})") and row[1] == f"{summaries[role]['jaccard']:.2f}"
+        assert row[6] == ("?" if params[role] is None else f"{params[role]:,}")
+        assert row[7] == {"vit-b": "80.18", "vit-s": "76.72"}[role]
+    difference = summaries["vit-b"]["jaccard"] - summaries["vit-s"]["jaccard"]
+    assert rows[3][:2] == ["ViT-B minus ViT-S", f"{difference:+.2f}"]
+    audit_rows = list(csv.reader((tmp_path / "rep" / "normals_audit.csv").open()))
+    assert audit_rows[1][1:] == [f"{audit['consistency_raw_deg']:.2f}°", "19.2°"]
+    assert audit_rows[2][1:] == [f"{audit['consistency_filtered_deg']:.2f}°", "15.5°"]
+    report = (tmp_path / "rep" / "REPORT.md").read_text()
+    assert "paper Sec. 4.3" in report and "paper Sec. 6.3" in report
+    code, _, err = segment(["report", "--run", f"ours={folders['vit-b']}", "--out",
+                            str(tmp_path / "bad"), "--normals-audit",
+                            str(folders["vit-b"] / "summary.json")])
+    assert code == 2 and "not the figures of a normals audit" in err and err.count("\n") == 1
+    code, _, err = segment(["report", "--run", f"ours={folders['vit-b']}", "--out",
+                            str(tmp_path / "bad"), "--backbone-ablation",
+                            f"vit-l={folders['vit-b']}"])
+    assert code == 2 and "unknown backbone ablation role vit-l" in err
