@@ -128,6 +128,13 @@ class _Table:
             shown = span or f"[{low_row:.8g}, {high_row:.8g}]"
             raise self.fail(row, f"{label} {values[row]:.8g} is outside {shown}")
 
+    def mean_of_seeds(self, mean: np.ndarray, per_seed: np.ndarray) -> None:
+        """Each row's ``mean`` is the mean of its per-seed values ``[rows, seeds]``."""
+        off = ~np.isclose(mean, per_seed.mean(1), rtol=_RTOL, atol=_ATOL)
+        if off.any():
+            row = int(np.flatnonzero(off)[0])
+            raise self.fail(row, f"mean {mean[row]:.8g} is not the mean of its seeds' values")
+
     def unique(self, keys: Sequence[str]) -> None:
         """No two rows share ``keys``."""
         repeated = self.frame.duplicated(list(keys), keep="first").to_numpy()
@@ -202,10 +209,7 @@ def check_summary(frame: pd.DataFrame, file: str | os.PathLike[str], fix: str,
         row = int(np.flatnonzero(n_seeds != len(seeds))[0])
         raise table.fail(row, f"n_seeds is {n_seeds[row]:g}; the sweep ran {len(seeds)} seeds")
     table.unique(SUMMARY_KEYS)
-    off = ~np.isclose(mean, per_seed.mean(1), rtol=_RTOL, atol=_ATOL)
-    if off.any():
-        row = int(np.flatnonzero(off)[0])
-        raise table.fail(row, f"mean {mean[row]:.8g} is not the mean of its seeds' values")
+    table.mean_of_seeds(mean, per_seed)
     _against_results(table, per_seed, seeds, results)
 
 
@@ -263,10 +267,7 @@ def check_delta(frame: pd.DataFrame, file: str | os.PathLike[str], fix: str,
         table.empty("p_value", p_value, "permutations")
     table.within("p_value", p_value, np.nextafter(0.0, 1.0), 1.0, span="(0, 1]")
     table.unique(DELTA_KEYS)
-    off = ~np.isclose(mean, per_seed.mean(1), rtol=_RTOL, atol=_ATOL)
-    if off.any():
-        row = int(np.flatnonzero(off)[0])
-        raise table.fail(row, f"mean {mean[row]:.8g} is not the mean of its seeds' values")
+    table.mean_of_seeds(mean, per_seed)
     _delta_against_results(table, per_seed, seeds, results)
 
 

@@ -170,7 +170,7 @@ def test_the_layer_choice_is_read_defensively():
     assert layer_choice(router({"layer_choice": "odd"}))["chosen_on"] == NO_CHOICE
 
 
-# --- What the normal error is measured against --------------------------------------------
+# --- What the normal error is compared with --------------------------------------------
 
 
 def _without_normals(scenes, folder):
