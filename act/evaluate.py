@@ -290,15 +290,21 @@ def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
     names = [a for a in AFFORDANCES if (items["affordance"] == a).any()]
     x = np.arange(len(names))
     groups = items.groupby("affordance")
-    panels = (("on_part", "oracle_on_part", 100.0, "on part (%)"),
-              ("normal_error_deg", "oracle_normal_error_deg", 1.0, "normal error (°)"))
-    for axis, (mine, oracle, scale, title) in zip(axes, panels, strict=True):
+    panels = (("on_part", "oracle_on_part", 100.0, "on part (%)",
+               "packet's contact point on the required part"),
+              ("normal_error_deg", "oracle_normal_error_deg", 1.0, "normal error (°)",
+               "mean normal error at the contact point"))
+    for axis, (mine, oracle, scale, label_y, title) in zip(axes, panels, strict=True):
         for offset, column, label in ((-0.2, mine, "router"), (0.2, oracle, "oracle router")):
-            values = [scale * groups.get_group(a)[column].dropna().astype(float).mean()
-                      for a in names]
+            values = np.array([scale * groups.get_group(a)[column].dropna().astype(float).mean()
+                               for a in names])
             axis.bar(x + offset, np.nan_to_num(values), width=0.4, label=label)
+            for i in np.flatnonzero(np.isnan(values)):  # nothing to average: not a 0 bar
+                axis.text(x[i] + offset, 0, "n/a", rotation=90, ha="center", va="bottom",
+                          fontsize=7, color="0.4")
         axis.set_xticks(x, names, rotation=45, ha="right")
-        axis.set_ylabel(title)
+        axis.set_ylabel(label_y)
+        axis.set_title(title, fontsize="medium")
     axes[0].set_ylim(0, 100)
     axes[0].legend(fontsize="small")
     return fig

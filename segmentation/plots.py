@@ -118,7 +118,9 @@ def plot_per_class(
     ax.set_ylabel("Jaccard x100")
     ax.set_ylim(0, 100)
     ax.set_title("Per-class Jaccard (aff-seg-eval protocol)")
-    ax.legend(fontsize=8, loc="lower right")
+    # Below the axes, so it hides none of the bars.
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2,
+              frameon=False)
     ax.grid(axis="y", alpha=0.3)
     if path is not None:
         save_figure(fig, path, bbox_inches="tight")
