@@ -13,7 +13,7 @@
    classes (:func:`segmentation.grasp.grasp_packet`): the 2-D contact point, the 3-D point when
    depth is given (with the given intrinsics, else Kinect v1 scaled to the image when it is
    4:3; another aspect would make them anisotropic, so the point is left out and
-   ``point_note`` says why: :func:`default_camera`), the normal.
+   ``point_note`` says why: :func:`segmentation.grasp.default_camera`), the normal.
 
 A router fitted on another VLA (another config hash or weights fingerprint) is refused before
 anything runs. Example (the tiny models; ``act_router`` and ``act_segmenter`` are test fixtures)::
@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from act.config import TAU_INTERVAL, check_intrinsics
+from act.config import check_intrinsics
 from act.overlay import ActOverlay, render_act_overlay
 from affprobe.config import Interval
 from affprobe.images import read_depth_file, read_rgb
@@ -44,20 +44,12 @@ from affprobe.taxonomy import AFFORDANCES
 from probing.models import load_model
 from probing.router import ROUTER_FILE, WEIGHTS_FILE, load_router, query_states
 from segmentation.checkpoint import load_run, read_run_config
-from segmentation.config import DEFAULT_TAU
-from segmentation.grasp import grasp_packet, intrinsics_tuple
-from segmentation.predict import (
-    default_intrinsics,
-    predict_maps,
-    resolve_fit,
-    run_frame_size,
-)
+from segmentation.config import DEFAULT_TAU, TAU_INTERVAL
+from segmentation.grasp import default_camera, grasp_packet, intrinsics_tuple
+from segmentation.predict import predict_maps, resolve_fit, run_frame_size
 
 #: The stages ``timings`` reports, in order (seconds each; ``total`` is their sum).
 STAGES = ("vla", "router", "decoder", "packet")
-#: How far ``fx / fy`` of the Kinect v1 defaults scaled to an image may be from 1: beyond it the
-#: image is not 4:3 and, without ``--intrinsics``, its packets get no 3-D point.
-ISOTROPY_TOLERANCE = 0.01
 
 ImageLike = Any  # a path, a PIL image or an RGB uint8 array [H, W, 3]
 
@@ -226,7 +218,7 @@ class Actor:
     @classmethod
     def load(cls, vla: str | os.PathLike[str], router: str | os.PathLike[str],
              segmenter: str | os.PathLike[str], *, checkpoint: str | None = None,
-             device: str = "cpu", dtype: str = "float32", weights: str = "best",
+             device: str = "auto", dtype: str = "auto", weights: str = "best",
              allow_download: bool = False, **settings: Any) -> Actor:
         """Load the three parts: the router and the run's config are read (and the router
         checked against the VLA) before the decoder loads."""
@@ -364,27 +356,6 @@ class Actor:
     def render_overlay(self, result: ActResult, image: ImageLike) -> ActOverlay:
         """:meth:`overlay` with a record of what it shows (the masks drawn, its text)."""
         return render_act_overlay(_rgb(image)[0], result, self.tau)
-
-
-def default_camera(height: int, width: int) -> tuple[tuple[float, float, float, float], str,
-                                                     str | None]:
-    """The intrinsics used without ``--intrinsics``: Kinect v1 scaled to the image, where they
-    came from, and why no 3-D point is given (None for a 4:3 image, where they stay isotropic).
-
-    >>> default_camera(240, 320)[2] is None
-    True
-    >>> default_camera(512, 512)[2]
-    'no --intrinsics and the image is not 4:3 (512x512): the Kinect v1 defaults would be \
-anisotropic (fx 420, fy 560); pass --intrinsics FX,FY,CX,CY for a 3-D point'
-    """
-    k = intrinsics_tuple(default_intrinsics(height, width))
-    source = f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to {width}x{height}"
-    if abs(k[0] / k[1] - 1.0) <= ISOTROPY_TOLERANCE:
-        return k, source, None
-    note = (f"no --intrinsics and the image is not 4:3 ({width}x{height}): the Kinect v1 "
-            f"defaults would be anisotropic (fx {k[0]:.4g}, fy {k[1]:.4g}); pass --intrinsics "
-            "FX,FY,CX,CY for a 3-D point")
-    return k, f"{source} (anisotropic: no 3-D point)", note
 
 
 def _query_image(image: ImageLike) -> Any:

@@ -53,6 +53,8 @@ def check_parts(config: ActConfig | Any) -> tuple[Any, Any]:
 def check_folder_use(folder: Path, queries: bool) -> None:
     """Refuse a folder that holds the other mode's answers (``answers.jsonl`` of a queries
     file, or ``act.json`` of one query), before anything is loaded or written."""
+    if not folder.is_dir():
+        return
     if queries and (folder / ACT_JSON).exists():
         raise FolderOwnershipError(
             f"output folder {folder} holds the answer of one query ({ACT_JSON}); `affprobe act "
@@ -72,8 +74,9 @@ def record(result: ActResult, actor: Actor, **extra: Any) -> dict[str, Any]:
 
 def act(config: ActConfig, image: str | os.PathLike[str], instruction: str,
         depth: str | os.PathLike[str] | None = None,
-        out: str | os.PathLike[str] | None = None) -> ActResult:
-    """``affprobe act IMAGE INSTRUCTION``: answer one query, writing into ``out`` if given."""
+        out: str | os.PathLike[str] | None = None, *, overwrite: bool = False) -> ActResult:
+    """``affprobe act IMAGE INSTRUCTION``: answer one query, writing into ``out`` if given
+    (a folder holding an earlier answer is replaced only with ``overwrite``)."""
 
     config.validate()
     if not instruction.strip():
@@ -84,7 +87,8 @@ def act(config: ActConfig, image: str | os.PathLike[str], instruction: str,
     if out is None:
         return load_actor(config).act(image, instruction, depth, intrinsics=config.intrinsics,
                                       top_k=config.top_k)
-    with output_folder(out, AFFPROBE_ACT) as folder:
+    check_folder_use(Path(out), queries=False)  # the other mode's folder: said as such
+    with output_folder(out, AFFPROBE_ACT, overwrite=overwrite) as folder:
         check_folder_use(folder, queries=False)
         actor = load_actor(config)
         result = actor.act(image, instruction, depth, intrinsics=config.intrinsics,

@@ -17,7 +17,7 @@ import argparse
 import sys
 
 from act.config import ActConfig, ActEvalConfig
-from affprobe.cli_util import run_cli
+from affprobe.cli_util import add_overwrite_flag, run_cli
 from affprobe.config import add_config_arguments, config_from_arguments
 
 
@@ -35,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.add_argument("--depth", metavar="PNG", help="depth of the image (uint16 mm PNG or .npy m)")
     a.add_argument("--queries", metavar="FILE.csv", help="answer every row of a queries file")
     a.add_argument("--out", metavar="DIR", help="output folder (required with --queries)")
+    add_overwrite_flag(a)
     a.set_defaults(func=_act, spec=add_config_arguments(a, ActConfig))
 
     e = subparsers.add_parser(
@@ -45,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "error (against exact normals, else normals derived from depth), each also with an "
         "oracle router.")
     e.add_argument("--out", required=True, metavar="DIR", help="report folder")
+    add_overwrite_flag(e)
     e.set_defaults(func=_act_eval, spec=add_config_arguments(e, ActEvalConfig))
 
     d = subparsers.add_parser(
@@ -54,12 +56,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "query (the first evaluated pair with a packet on its part, else any packet, else a "
         "mug), and write reports/demo/act/. The models are random.")
     d.add_argument("--report", default="reports/demo", metavar="DIR",
-                   help="the probing demo's folder (default reports/demo)")
+                   help="the probing demo's folder (default: reports/demo)")
     d.add_argument("--out", default="reports/demo/act", metavar="DIR",
-                   help="output folder (default reports/demo/act)")
+                   help="output folder, replaced on every run (default: reports/demo/act)")
     d.add_argument("--segmenter", default="", metavar="RUN",
                    help="decoder run (default: the segmentation demo's seed 42)")
-    d.add_argument("--no-eval", action="store_true", help="skip the end-to-end evaluation")
+    d.add_argument("--no-eval", action="store_true",
+                   help="skip the end-to-end evaluation (default: off)")
     d.set_defaults(func=_demo_act)
 
 
@@ -74,6 +77,9 @@ def _act(args: argparse.Namespace) -> int:
                              "the other")
         if args.out is None:
             raise ValueError("--queries needs --out DIR (where answers.jsonl goes)")
+        if args.overwrite:
+            raise ValueError("--overwrite does not apply to --queries, which resumes the "
+                             "answers in --out; choose a new --out to start over")
         outcome = act_queries(config, args.queries, args.out)
         if outcome.no_point:
             print(f"affprobe act: warning: {outcome.no_point} answers have no 3-D point: no "
@@ -83,7 +89,10 @@ def _act(args: argparse.Namespace) -> int:
         return 1 if outcome.failures else 0
     if args.image is None or args.instruction is None:
         raise ValueError("give IMAGE and INSTRUCTION, or --queries FILE.csv")
-    result = act(config, args.image, args.instruction, args.depth, args.out)
+    if args.overwrite and args.out is None:
+        raise ValueError("--overwrite applies with --out DIR only")
+    result = act(config, args.image, args.instruction, args.depth, args.out,
+                 overwrite=args.overwrite)
     if result.point_note is not None:
         print(f"affprobe act: warning: no 3-D point: {result.point_note}", file=sys.stderr)
     print(result.summary())
@@ -96,7 +105,8 @@ def _act(args: argparse.Namespace) -> int:
 def _act_eval(args: argparse.Namespace) -> int:
     from act.evaluate import run_act_eval, summary_table  # lazy: as above
 
-    summary = run_act_eval(config_from_arguments(args.spec, args), args.out)
+    summary = run_act_eval(config_from_arguments(args.spec, args), args.out,
+                           overwrite=args.overwrite)
     print(summary_table(summary).markdown(), end="")
     print("wrote " + ", ".join(f"{args.out}/{name}" for name in
                                ("REPORT.md", "summary.json", "items.csv", "act_eval.png")))

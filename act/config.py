@@ -22,12 +22,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from affprobe.config import check_numbers, float_list, nested, option
-from affprobe.device import DTYPES
-from segmentation.config import DEFAULT_TAU
+from affprobe.config import (
+    check_numbers,
+    device_option,
+    dtype_option,
+    float_list,
+    nested,
+    option,
+)
+from segmentation.config import DEFAULT_TAU, TAU_INTERVAL
 
-#: The mask threshold's range: ``segment predict``'s (a pixel is in the mask where p > tau).
-TAU_INTERVAL = "[0, 1)"
 #: The smallest focal length accepted, in pixels. Under one pixel, a 640-pixel-wide image would
 #: span more than 179.6 degrees: no pinhole camera; normalised intrinsics (fx ~ 1, cx ~ 0.5)
 #: fail here instead of giving points hundreds of times too far out.
@@ -75,8 +79,8 @@ class ModelsConfig:
     segmenter: str = option("", required=True, metavar="RUN",
                             help="a `segment train` run folder (the decoder)")
     weights: str = option("best", choices=("best", "last"), help="which weights of the run")
-    device: str = option("cpu", help="cpu, cuda, cuda:N or auto (both models)")
-    dtype: str = option("float32", choices=DTYPES, help="the VLA's dtype")
+    device: str = device_option("where both models run")
+    dtype: str = dtype_option("the VLA's dtype")
     batch_size: int = option(8, metavar="N", help="queries per VLA forward",
                              interval="[1, inf)")
     tau: float = option(DEFAULT_TAU, help="mask threshold of the grasp packets (Eq. 2)",
@@ -97,7 +101,7 @@ class ActConfig:
     intrinsics: tuple[float, ...] | None = option(
         None, parse=float_list, metavar="FX,FY,CX,CY",
         help="camera intrinsics of the image in pixels, fx, fy >= 1 (default: Kinect v1 "
-             "scaled to the image)")
+             "scaled to a 4:3 image; other images get no 3-D point)")
     overlays: bool = option(True, help="write an overlay PNG per query")
 
     def validate(self) -> ActConfig:

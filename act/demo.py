@@ -115,15 +115,15 @@ def answer_demo_query(config: DemoActConfig | None = None) -> Path:
                                 "`probe demo` first")
     segmenter = _segmenter(config)
     scenes = Path(config.scenes) if config.scenes else demo_scenes(progress=False)
-    with output_folder(config.out, AFFPROBE_DEMO_ACT) as out:
+    with output_folder(config.out, AFFPROBE_DEMO_ACT, overwrite=True) as out:
         router = fit_router(open_store(store), out / "router",
-                            RouterConfig(layer="best", seed=DEMO_SEED))
+                            RouterConfig(layer="best", seed=DEMO_SEED), overwrite=True)
         models = ModelsConfig(vla=router.model, router=str(out / "router"),
                               segmenter=str(segmenter))
         evaluation = []
         if config.evaluate:
             summary = run_act_eval(ActEvalConfig(models=models, data=str(scenes)),
-                                   out / "eval", note=DEMO_NOTE)
+                                   out / "eval", note=DEMO_NOTE, overwrite=True)
             items = pd.read_csv(out / "eval" / "items.csv")
             frame, instruction, why = chosen_query(scenes, items, router.seed)
             evaluation = ["## End to end on the segmentation demo's test scenes", "",

@@ -311,16 +311,18 @@ def plot_act_eval(items: pd.DataFrame, ax: Any = None) -> Any:
 
 
 def run_act_eval(config: ActEvalConfig, out: str | os.PathLike[str], *,
-                 decode: Decode | None = None, note: str = "") -> dict[str, Any]:
-    """``affprobe act-eval``: score, and write the report folder ``out``; returns the summary
-    (:func:`summarise`'s, with ``seed``, ``rows``, ``layer_choice`` and ``normals``)."""
+                 decode: Decode | None = None, note: str = "",
+                 overwrite: bool = False) -> dict[str, Any]:
+    """``affprobe act-eval``: score, and write the report folder ``out`` (an earlier report
+    there is replaced only with ``overwrite``); returns the summary (:func:`summarise`'s, with
+    ``seed``, ``rows``, ``layer_choice`` and ``normals``)."""
 
     config.validate()
     UMDDataset(config.data)  # a missing data folder: one error, before any output
     router, train_config = check_parts(config)
     plan = plan_eval(router, config.data, seed=config.seed, split=config.split,
                      frames=config.frames, train_config=train_config)
-    with output_folder(out, AFFPROBE_ACT_EVAL) as folder:
+    with output_folder(out, AFFPROBE_ACT_EVAL, overwrite=overwrite) as folder:
         actor = load_actor(config)
         items = score_plan(actor, plan, decode, progress=config.models.progress)
         summary = {**summarise(items), "seed": plan.rows["seed"], "rows": plan.rows,

@@ -266,7 +266,8 @@ def act_queries(config: ActConfig, queries_file: str | os.PathLike[str],
               f"{Path(out) / FAILURES} lists every failed row", file=sys.stderr)
     inputs = input_record(config, queries_file, list(rows.values()), router)
     answered = [r for r, _ in good]
-    with output_folder(out, AFFPROBE_ACT) as folder:
+    check_folder_use(Path(out), queries=True)  # the other mode's folder: said as such
+    with output_folder(out, AFFPROBE_ACT, resume=True) as folder:
         check_folder_use(folder, queries=True)
         partial = folder / PARTIAL
         check_resume(partial, read_run_record(folder), inputs, answered)

@@ -14,11 +14,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth = subparsers.add_parser(
         "synth",
         help="render a synthetic set in the UMD layout (with exact normals)",
-        description="Render labelled tools on a table into DIR in the UMD Part-Affordance "
-        "layout, plus exact per-pixel normals (_normals.npy). Same seed, same bytes.",
+        description="Render labelled tools on a table into --out in the UMD Part-Affordance "
+        "layout (_rgb.jpg, _depth.png, _label.mat per frame), plus exact per-pixel normals "
+        "(_normals.npz, array 'normals'). Same seed, same bytes.",
     )
-    synth.add_argument("--out", required=True, help="output folder (must be absent or empty)")
-    synth.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    synth.add_argument("--out", required=True, metavar="DIR",
+                       help="output folder (must be absent or empty)")
+    synth.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                       help="show the progress bar (default: --progress)")
     synth.set_defaults(func=_synth, spec=add_config_arguments(synth, SynthConfig))
 
     check = subparsers.add_parser(
@@ -27,9 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Print every difference between affprobe's category -> affordance table "
         "and the label ids found in DIR's label maps; exit 1 if there is any.",
     )
-    check.add_argument("--data", required=True, help="UMD folder (real or synthetic)")
-    check.add_argument("--max-frames-per-instance", type=int, default=10, metavar="K",
-                       help="label maps read per instance, evenly spaced (0: all; default 10)")
+    check.add_argument("--data", required=True, metavar="DIR",
+                       help="UMD folder (real or synthetic)")
+    check.add_argument("--max-frames-per-instance", type=int, default=10, metavar="N",
+                       help="label maps read per instance, evenly spaced (0: all) (default: 10)")
     check.set_defaults(func=_check_taxonomy)
 
 
@@ -42,7 +46,7 @@ def _synth(args: argparse.Namespace) -> int:
         seed=config.seed,
         height=config.height,
         width=config.width,
-        progress=not args.no_progress,
+        progress=args.progress,
         categories=config.categories,
     )
     print(f"wrote {root}")

@@ -30,6 +30,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from affprobe.device import DTYPES, check_device
+
 _MISSING = dataclasses.MISSING
 
 
@@ -92,6 +94,36 @@ def nested(
         default_factory=factory,
         metadata={"nested": True, "prefix": prefix, "exclude": tuple(exclude), "cli": cli},
     )
+
+
+def argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``parse`` with its ``ValueError`` turned into argparse's error (one line, exit 2)."""
+
+    def wrapped(text: str):
+        try:
+            return parse(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    wrapped.__name__ = parse.__name__
+    return wrapped
+
+
+#: The metavar of every ``--device`` flag.
+DEVICE_METAVAR = "auto|cpu|cuda[:N]"
+
+
+def device_option(help: str) -> Any:
+    """The ``--device`` field every stage shares: ``auto`` by default (CUDA when torch sees a
+    GPU, else CPU), checked as :func:`affprobe.device.check_device` checks it."""
+    return option("auto", parse=argument_type(check_device), metavar=DEVICE_METAVAR,
+                  help=f"{help}; auto: CUDA when torch sees a GPU, else CPU")
+
+
+def dtype_option(help: str) -> Any:
+    """The ``--dtype`` field every model-loading stage shares: ``auto`` by default."""
+    return option("auto", choices=DTYPES,
+                  help=f"{help}; auto: float32 on CPU, the checkpoint's own dtype on CUDA")
 
 
 def split_list(text: str) -> tuple[str, ...]:
@@ -208,6 +240,7 @@ class Leaf:
     metavar: str | None
     choices: tuple[Any, ...] | None
     required: bool
+    interval: str | None = None
 
 
 @dataclass
@@ -282,6 +315,7 @@ def _leaves(
                 metavar=meta.get("metavar"),
                 choices=meta.get("choices"),
                 required=bool(meta.get("required")),
+                interval=meta.get("interval"),
             )
         )
     return out
@@ -324,14 +358,20 @@ def add_config_arguments(
             # A bool defaulting to None is three-way: unset (None), --flag, --no-flag.
             unset = leaf.default is None
             action = argparse.BooleanOptionalAction if leaf.default or unset else "store_true"
+            if not unset:
+                help_text += f" (default: {leaf.flag if leaf.default else 'off'})"
             parser.add_argument(leaf.flag, dest=leaf.dest, action=action,
-                                default=None if unset else bool(leaf.default), help=help_text)
+                                default=None if unset else bool(leaf.default),
+                                help=help_text.replace("%", "%%"))
             continue
         shown = leaf.default
         if isinstance(shown, tuple):
             shown = ",".join(str(v) for v in shown)
-        if shown is not None and not leaf.required:
-            help_text = f"{help_text} (default: {shown})"
+        notes = [] if shown in (None, "") or leaf.required else [f"default: {shown}"]
+        if leaf.interval is not None:
+            notes.append(f"range: {Interval.parse(leaf.interval)}")
+        if notes:
+            help_text = f"{help_text} ({'; '.join(notes)})"
         parser.add_argument(
             leaf.flag,
             dest=leaf.dest,

@@ -4,9 +4,11 @@ Every output folder records the command that made it in its ``run.json`` (``kind
 :data:`affprobe.kinds.FOLDER_KINDS`, e.g. ``"probe extract"``). :func:`output_folder` opens a
 folder for a command, the one way every command does:
 
-- it creates the folder, or accepts an empty one, or one the same kind of command made (to
-  resume or redo it); a folder made by another kind of command, or a non-empty folder affprobe
-  did not make, is refused with a message naming the folder, its owner and what to do;
+- it creates the folder, or accepts an empty one, or one the same kind of command made: to
+  resume it (the kinds that resume, :attr:`affprobe.kinds.FolderKind.resumable`), or, for the
+  others, to replace its outputs only when asked (``overwrite``: the ``--overwrite`` flag); a
+  folder made by another kind of command, or a non-empty folder affprobe did not make, is
+  refused with a message naming the folder, its owner and what to do;
 - it takes an OS advisory lock (``fcntl.flock`` on ``.affprobe.lock``) for the life of the run:
   a second process on the same folder gets one line naming the folder and the holder's PID, and
   the OS releases the lock if the holder dies, so a killed run never leaves a stale lock;
@@ -16,9 +18,8 @@ folder for a command, the one way every command does:
   :func:`affprobe.io.make_temporary`), never anything else, and never through a symbolic link
   (:func:`remove_temporaries`). A folder holding nothing but the lock and such names counts as
   empty; a user's ``.draft.tmp`` makes it non-empty, so it is refused untouched;
-- a folder this call created is removed again if the command fails before writing anything,
-  where the kind says so (:attr:`affprobe.kinds.FolderKind.remove_unused`: the segment
-  commands').
+- a folder this call created is removed again if the command fails before writing anything
+  but its ``run.json``.
 
 Cleaning up inside an output folder: :func:`is_within` says whether a path lies in the folder
 without a symbolic link on the way, :func:`remove_within` removes a file or folder only then (a
@@ -29,7 +30,7 @@ Example:
     >>> with output_folder(scratch / "sweep", PROBE_SWEEP) as out:
     ...     _ = mark_folder(out, PROBE_SWEEP, {"seeds": [41]})
     >>> _ = make_temporary(scratch / "sweep" / "results.csv").write_text("half")  # a killed write
-    >>> with output_folder(scratch / "sweep", PROBE_SWEEP):
+    >>> with output_folder(scratch / "sweep", PROBE_SWEEP, overwrite=True):
     ...     pass
     >>> sorted(p.name for p in (scratch / "sweep").iterdir()), folder_kind(scratch / "sweep")
     (['.affprobe.lock', 'run.json'], 'probe sweep')
@@ -38,6 +39,11 @@ Example:
     Traceback (most recent call last):
     ...
     affprobe.errors.FolderOwnershipError: output folder .../sweep was made by `probe sweep`; ...
+    >>> with output_folder(scratch / "sweep", PROBE_SWEEP):
+    ...     pass
+    Traceback (most recent call last):
+    ...
+    affprobe.errors.FolderOwnershipError: output folder .../sweep already holds the outputs of ...
 """
 
 from __future__ import annotations
@@ -165,8 +171,11 @@ def _contents(folder: Path) -> list[Path]:
 
 
 def check_ownership(folder: str | os.PathLike[str], kind: str,
-                    accept: Iterable[str] = ()) -> None:
-    """Refuse ``folder`` unless it is absent, empty, or made by ``kind`` (or one of ``accept``)."""
+                    accept: Iterable[str] = (), *, overwrite: bool = False,
+                    resume: bool | None = None) -> None:
+    """Refuse ``folder`` unless it is absent, empty, or made by ``kind`` (or one of ``accept``);
+    made by ``kind``, it is refused too unless the run resumes (``resume``, by default the
+    kind's :attr:`~affprobe.kinds.FolderKind.resumable`) or ``overwrite`` replaces it."""
     folder = Path(folder)
     if not folder.exists():
         if folder.is_symlink():
@@ -179,8 +188,14 @@ def check_ownership(folder: str | os.PathLike[str], kind: str,
     if not _contents(folder):
         return
     owner = folder_kind(folder)
-    if owner == kind or owner in set(accept):
+    if owner in set(accept):
         return
+    if owner == kind:
+        if overwrite or (folder_kind_info(kind).resumable if resume is None else resume):
+            return
+        raise FolderOwnershipError(
+            f"output folder {folder} already holds the outputs of a `{kind}` run; pass "
+            "--overwrite to replace them, or choose another output folder")
     if owner is None:
         raise FolderOwnershipError(
             f"output folder {folder} is not empty and was not made by affprobe (no {RUN_FILE}); "
@@ -248,39 +263,41 @@ def output_folder(
     *,
     accept: Iterable[str] = (),
     lock: bool = True,
+    overwrite: bool = False,
+    resume: bool | None = None,
 ) -> Iterator[Path]:
     """Open ``folder`` as the output of a ``kind`` command for the block (see the module).
 
     Creates it, locks it, checks ownership (``accept`` names other kinds whose folders this
-    command may write into) and writability, and removes a killed run's temporaries. Ownership
-    is checked again under the lock, so two processes cannot both claim an empty folder for
-    different commands. A folder this call created (and the parents it created) is removed if
-    the block fails leaving nothing but the lock, for the kinds whose
-    :class:`~affprobe.kinds.FolderKind` says ``remove_unused``. ``lock=False`` (non-main
-    ``torchrun`` ranks, whose rank 0 holds the lock) only checks: it neither removes temporaries
-    nor the folder, which another process owns.
+    command may write into; ``overwrite`` and ``resume`` as in :func:`check_ownership`) and
+    writability, and removes a killed run's temporaries. Ownership is checked again under the
+    lock, so two processes cannot both claim an empty folder for different commands. A folder
+    this call created (and the parents it created) is removed if the block fails leaving
+    nothing but the lock and ``run.json``. ``lock=False`` (non-main ``torchrun`` ranks, whose
+    rank 0 holds the lock) only checks: it neither removes temporaries nor the folder, which
+    another process owns.
     """
-    remove_unused = folder_kind_info(kind).remove_unused
     folder = Path(folder).expanduser()
-    check_ownership(folder, kind, accept)
+    rules = {"overwrite": overwrite, "resume": resume}
+    check_ownership(folder, kind, accept, **rules)
     created = _missing_folders(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise _cannot_create(folder, err) from None
     if not lock:
-        check_ownership(folder, kind, accept)
+        check_ownership(folder, kind, accept, **rules)
         check_writable(folder)
         yield folder
         return
     try:
         with lock_folder(folder):
-            check_ownership(folder, kind, accept)
+            check_ownership(folder, kind, accept, **rules)
             check_writable(folder)
             remove_temporaries(folder)
             yield folder
     except BaseException:
-        if remove_unused and created:
+        if created:
             _remove_unused(folder, created)
         raise
 
@@ -305,9 +322,11 @@ def _missing_folders(folder: Path) -> list[Path]:
 
 
 def _remove_unused(folder: Path, created: list[Path]) -> None:
-    """Remove the folders :func:`output_folder` created if nothing but the lock was written."""
+    """Remove the folders :func:`output_folder` created if nothing but the lock and the run
+    record was written."""
     with contextlib.suppress(OSError):
-        if {p.name for p in folder.iterdir()} <= {LOCK_FILE}:
+        if {p.name for p in folder.iterdir()} <= {LOCK_FILE, RUN_FILE}:
+            (folder / RUN_FILE).unlink(missing_ok=True)
             (folder / LOCK_FILE).unlink(missing_ok=True)
             for path in created:  # innermost first; rmdir removes only empty folders
                 path.rmdir()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -335,7 +336,8 @@ def _render_into(root: Path, config: SynthConfig, progress: bool, tqdm) -> None:
 
 
 def default_image_root(progress: bool = False) -> Path:
-    """The default synthetic set in ``cache_dir() / "synthetic-v1"``, rendered on first use.
+    """The default synthetic set in ``cache_dir() / "synthetic-v1"``, rendered on first use
+    (saying so in one line on stderr; ``progress`` adds a bar over its frames).
 
     Safe when several processes ask at once: each renders into its own temporary folder and
     the first rename wins.
@@ -343,6 +345,8 @@ def default_image_root(progress: bool = False) -> Path:
     root = cache_dir() / DEFAULT_SET_NAME
     if (root / "run.json").is_file():
         return root
+    print(f"rendering the synthetic image set in {root} (once: later runs reuse it)",
+          file=sys.stderr, flush=True)
     c = DEFAULT_SET
     try:
         render_dataset(root, c.instances_per_category, c.frames_per_instance, c.seed, c.height,

@@ -49,6 +49,7 @@ _EXPORTS: dict[str, str] = {
     "fit_router": "probing.router",
     "load_router": "probing.router",
     "query_states": "probing.router",
+    "causal": "probing.causal", "CausalConfig": "probing.causal.config",
     "LinearProbe": "probing.probes",
     "MLPProbe": "probing.probes",
     "load_model": "probing.models",

@@ -10,6 +10,7 @@ COMMAND_MODULES = [
     "probing.cli_extract",
     "probing.cli_sweep",
     "probing.cli_router",
+    "probing.cli_causal",
 ]
 
 

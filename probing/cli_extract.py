@@ -9,6 +9,7 @@ import argparse
 
 from affprobe.config import add_config_arguments, config_from_arguments
 from affprobe.distributed import is_main_process
+from probing.cli_common import add_progress_flag
 from probing.config import ExtractConfig
 
 
@@ -17,20 +18,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "extract",
         help="store the last-token state of every layer for every sample and condition",
         description=(
-            "Run a Qwen3-VL-family model (Psi0, Qwen3-VL-2B, the embedded tiny model) over "
-            "340 instructions x 4 images per category under each condition and store, per "
-            "sample, the state of every layer (hidden_states convention: 0 = embeddings ... "
-            "L = after the final norm). Offline unless --allow-download."
+            "Run a model over 340 instructions x 4 images per category under each condition "
+            "and store, per sample, the state of every layer (hidden_states convention: 0 = "
+            "embeddings ... L = after the final norm). The model is a registry name (Psi0 and "
+            "its ablations, Qwen3-VL-2B, the embedded tiny models, minilm), a checkpoint "
+            "folder or a hub id: Qwen3-VL runs on the prefix-cache fast path, the other "
+            "vision-language and text-only families on the generic path (docs/probing.md). "
+            "Offline unless --allow-download. The first use of a tiny model builds it into the "
+            "cache, and the first use of the synthetic images renders them (each once, said in "
+            "one line)."
         ),
     )
+    add_progress_flag(parser)
     spec = add_config_arguments(parser, ExtractConfig)
-    parser.set_defaults(func=lambda args: _run(config_from_arguments(spec, args)))
+    parser.set_defaults(func=lambda args: _run(args, config_from_arguments(spec, args)))
 
 
-def _run(config: ExtractConfig) -> int:
+def _run(args: argparse.Namespace, config: ExtractConfig) -> int:
     from probing.extract import extract_store  # lazy: keeps `probe --help` fast
 
-    store = extract_store(config, progress=True)
+    store = extract_store(config, progress=not args.no_progress)
     if is_main_process():  # under torchrun, rank 0 reports
         print(store.describe())
     return 0

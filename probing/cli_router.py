@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 
-from affprobe.config import add_config_arguments, config_from_arguments
+from affprobe.cli_util import add_overwrite_flag
+from affprobe.config import add_config_arguments
+from probing.cli_common import read_config, track_given
 from probing.config import RouterConfig
 
 SWEEP_GONE = ("--sweep is no longer read: --layer best chooses the layer on validation "
@@ -26,14 +28,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "weights.safetensors, run.json). --layer best chooses the layer on validation "
         "phrasings carved from the training phrasings (the probe fitted on the other training "
         "rows at every layer), so the test phrasings it is scored on play no part in the "
-        "choice.",
+        "choice. The flags of the probe not fitted (--linear-* with --probe mlp, --mlp-* "
+        "with linear) and --validation-* with a given layer are refused.",
     )
-    parser.add_argument("--store", required=True, metavar="DIR", help="an activation store")
+    parser.add_argument("--store", required=True, metavar="DIR",
+                        help="an activation store (probe extract --out; the demo's: "
+                        "reports/demo/stores/tiny, made by probe demo)")
     parser.add_argument("--out", required=True, metavar="DIR",
-                        help="the router folder: new, empty, or one that probe router made")
+                        help="the router folder: new or empty (a finished router's only with "
+                        "--overwrite)")
+    add_overwrite_flag(parser)
     parser.add_argument("--sweep", help=argparse.SUPPRESS)  # gone: refused with why, in _run
-    spec = add_config_arguments(parser, RouterConfig)
-    parser.set_defaults(func=lambda args: _run(args, config_from_arguments(spec, args)))
+    spec = track_given(parser, add_config_arguments(parser, RouterConfig))
+    parser.set_defaults(func=lambda args: _run(args, read_config(spec, args)))
 
 
 def _run(args: argparse.Namespace, config: RouterConfig) -> int:
@@ -42,5 +49,5 @@ def _run(args: argparse.Namespace, config: RouterConfig) -> int:
     if args.sweep is not None:
         raise ValueError(SWEEP_GONE)
 
-    print(fit_router(args.store, args.out, config).describe())
+    print(fit_router(args.store, args.out, config, overwrite=args.overwrite).describe())
     return 0

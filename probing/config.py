@@ -34,10 +34,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import check_numbers, nested, option
+from affprobe.config import argument_type, check_numbers, device_option, nested, option
 from affprobe.device import check_device
 from probing.extract.config import ExtractConfig  # nested below; users import it from here
-from probing.flags import DEVICE_METAVAR, MODEL_METAVAR, argument_type, parse_device
+from probing.flags import MODEL_METAVAR
 from probing.probes.settings import LinearSettings, MLPSettings  # nested below; users import here
 from probing.vocab import PROBES, at_least, check_probe
 from prompts.splits import SPLIT_KINDS
@@ -111,7 +111,8 @@ class SweepConfig:
         mlp_layers: layers for the MLP (same syntax), None = ``layers``.
         permutations, bootstrap: resamples for Delta's p-value and interval (0 = skip).
         control_task: also fit the control task and report selectivity.
-        device: ``cpu``, ``cuda`` (``cuda:N``), ``auto``.
+        device: ``auto`` (CUDA when torch sees a GPU, else CPU), ``cpu``, ``cuda``
+            (``cuda:N``).
         threads: torch CPU threads while fitting; None = one on CPU for hidden size < 512 or on
             machines with 2 cores or fewer (where thread synchronisation costs more than it
             gains), else torch's default.
@@ -144,9 +145,7 @@ class SweepConfig:
     control_task: bool = option(
         False, help="also fit the control task (a random label per instruction), report selectivity"
     )
-    device: str = option(
-        "cpu", parse=parse_device, metavar=DEVICE_METAVAR, help="where the probes are fitted"
-    )
+    device: str = device_option("where the probes are fitted")
     threads: int | None = option(
         None, metavar="N",
         help="torch CPU threads while fitting (default: one on CPU for hidden size < 512 or "
@@ -216,7 +215,7 @@ class ReportConfig:
 
 
 def _run_sweep() -> SweepConfig:
-    return SweepConfig(probes=("linear", "mlp"), device="auto")
+    return SweepConfig(probes=("linear", "mlp"))
 
 
 @dataclass
@@ -233,7 +232,7 @@ class RunConfig:
             (the report's text-only row), or None.
         extract: the extraction settings of both models (``run`` sets each one's ``model``,
             ``checkpoint`` and ``out``, and gives the control the model's image transform).
-        sweep: the sweep settings (default: linear and MLP probes, ``device="auto"``).
+        sweep: the sweep settings (default: linear and MLP probes).
         report: the report settings (``run`` sets its ``control``, and its ``allow_mixed`` to
             the sweep's).
     """
@@ -316,7 +315,7 @@ class RouterConfig:
         validation_phrasings: with ``best``, the training phrasings of each pair held out for
             validation in each draw.
         validation_seeds: with ``best``, one draw of the validation phrasings per seed.
-        device: where the probe is fitted.
+        device: where the probe is fitted (``auto``: CUDA when torch sees a GPU, else CPU).
     """
 
     layer: str = option("best", required=True, parse=argument_type(check_router_layer),
@@ -337,8 +336,7 @@ class RouterConfig:
         help="with --layer best: one draw of the validation phrasings per seed",
         interval="[0, inf)",
     )
-    device: str = option("cpu", parse=parse_device, metavar=DEVICE_METAVAR,
-                         help="where the probe is fitted")
+    device: str = device_option("where the probe is fitted")
     linear: LinearSettings = nested(LinearSettings)
     mlp: MLPSettings = nested(MLPSettings)
 

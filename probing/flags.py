@@ -16,30 +16,11 @@ Example:
 
 from __future__ import annotations
 
-import argparse
-from collections.abc import Callable
-from typing import Any
-
-from affprobe.config import split_list
-from affprobe.device import check_device
+from affprobe.config import argument_type, split_list
 from probing.samples import check_condition
 from probing.transforms import check_image_transform
 
-DEVICE_METAVAR = "auto|cpu|cuda[:N]"
 MODEL_METAVAR = "NAME|PATH|HUB_ID"
-
-
-def argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
-    """``parse`` with its ``ValueError`` turned into argparse's error (a usage line, exit 2)."""
-
-    def wrapped(text: str):
-        try:
-            return parse(text)
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-
-    wrapped.__name__ = parse.__name__
-    return wrapped
 
 
 def _conditions(text: str) -> tuple[str, ...]:
@@ -50,5 +31,4 @@ def _conditions(text: str) -> tuple[str, ...]:
 
 
 parse_conditions = argument_type(_conditions)
-parse_device = argument_type(check_device)
 parse_image_transform = argument_type(check_image_transform)

@@ -6,7 +6,8 @@ seeds the MLP), trains all layers and seeds of a condition as one batched comput
 (:mod:`probing.probes`), and returns a :class:`~probing.results.SweepResult`, written into ``out``
 as ``results.csv``, ``summary.csv``, ``delta.csv`` and ``run.json`` (:mod:`probing.results`).
 ``out`` is opened before anything is computed (:func:`affprobe.runfolder.output_folder`: new,
-empty or a ``probe sweep`` folder, writable, locked for the run), and every store file is checked
+empty, or a ``probe sweep`` folder replaced only with ``overwrite``; writable, locked for the
+run), and every store file is checked
 against the size and SHA-256 its manifest records before a probe is fitted.
 
 Example:
@@ -332,6 +333,7 @@ def sweep(
     config: SweepConfig | None = None,
     *,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> SweepResult:
     """Run the probes over every store, condition, layer and seed; write the tables to ``out``.
 
@@ -340,11 +342,13 @@ def sweep(
         out: output folder (created), or None to keep the result in memory only.
         config: what to run (default ``SweepConfig()``: linear probe, all layers, 3 seeds).
         progress: show a progress bar.
+        overwrite: replace the tables of a finished sweep in ``out`` (without it, such a
+            folder is refused: ``--overwrite``).
     """
     config = (config or SweepConfig()).validate()
     if out is None:
         return _sweep(stores, None, config, progress)
-    with output_folder(out, PROBE_SWEEP) as folder:
+    with output_folder(out, PROBE_SWEEP, overwrite=overwrite) as folder:
         return _sweep(stores, folder, config, progress)
 
 

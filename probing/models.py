@@ -173,8 +173,13 @@ def resolve_model(
     name_or_path: str | os.PathLike[str],
     checkpoint: str | os.PathLike[str] | None = None,
     allow_download: bool = False,
+    *,
+    progress: bool = False,
 ) -> ResolvedModel:
     """Return ``(name, local folder, registry spec or None)`` for a ``--model`` value.
+
+    A tiny registry model is built on first use (:func:`probing.tiny_model.ensure_tiny_model`:
+    one line on stderr, and a bar over its steps with ``progress``).
 
     Raises:
         ValueError: ``name_or_path`` is neither a registry name, a folder, nor ``owner/name``.
@@ -190,7 +195,7 @@ def resolve_model(
             path = resolve_checkpoint(root, what=f"model {spec.name!r}")
             return ResolvedModel(spec.name, path, spec)
         if spec.source == "builtin":
-            return ResolvedModel(spec.name, ensure_tiny_model(spec.name), spec)
+            return ResolvedModel(spec.name, ensure_tiny_model(spec.name, progress=progress), spec)
         if spec.source.startswith(PACKAGE_SOURCE):
             return ResolvedModel(spec.name, _package_folder(spec), spec)
         path = resolve_checkpoint(
@@ -405,6 +410,8 @@ def load_model(
     allow_pickle: bool = False,
     local_rank: int = 0,
     trust_remote_code: bool = False,
+    *,
+    progress: bool = True,
 ) -> LoadedModel:
     """Load a checkpoint and its processor (or tokenizer), offline unless ``allow_download``.
 
@@ -422,8 +429,10 @@ def load_model(
         allow_pickle: accept a folder that holds only pickled (``.bin``) weights.
         local_rank: the CUDA device index used with ``device="auto"|"cuda"`` (torchrun).
         trust_remote_code: run model and processor code shipped in the checkpoint folder.
+        progress: show transformers' bar over loading the weights.
     """
     import transformers
+    from transformers.utils import logging as hf_logging
 
     check_dtype(dtype)
     torch_device = resolve_device(device, local_rank)
@@ -436,7 +445,14 @@ def load_model(
     torch_dtype = resolve_dtype(dtype, torch_device, config)
     processor_path = _processor_path(path, spec, allow_download, kind)
     auto = getattr(transformers, AUTO_CLASSES[kind])
-    network = _load_network(auto, path, torch_dtype, files, trust_remote_code)
+    bars = hf_logging.is_progress_bar_enabled()
+    if not progress:
+        hf_logging.disable_progress_bar()
+    try:
+        network = _load_network(auto, path, torch_dtype, files, trust_remote_code)
+    finally:
+        if bars:
+            hf_logging.enable_progress_bar()
     reader = transformers.AutoProcessor if kind in VISION_KINDS else transformers.AutoTokenizer
     processor = reader.from_pretrained(processor_path, trust_remote_code=trust_remote_code)
     return LoadedModel(

@@ -13,7 +13,10 @@ set; no model twice) and writes into ``out``::
                                  of instruction_only, beside the VLAs' (when one was swept)
     tables/best_layers.{md,csv,tex}    argmax of full accuracy and argmax of Delta per model
     tables/linear_vs_mlp.{md,csv,tex}  both probes at the last layer (when the MLP ran)
-    run.json                     ``kind: "probe report"``, this report's config, inputs, versions
+    causal.png                   with ``causal`` folders (``probe causal``): "decodable vs used"
+                                 (causal_2.png, ... for a second folder, ...)
+    run.json                     ``kind: "probe report"``, this report's config, inputs (the
+                                 causal folders' configs too), versions
 
 Markdown and LaTeX tables show percentages; the CSV tables hold the same numbers unformatted.
 Every table states its std convention (the sample std over seeds, ddof 1): a note line under the
@@ -24,7 +27,10 @@ refused unless ``ReportConfig.allow_mixed``; then every table and figure carries
 :func:`model_order`: the control (``ReportConfig.control``) first, text-only models last.
 The sweeps' CSVs are verified as they are read (:func:`~probing.results.load_sweep`) and checked
 to hold every row the sweeps ran (:func:`~probing.results.check_complete`) before the report
-folder is opened (:func:`affprobe.runfolder.output_folder`).
+folder is opened (:func:`affprobe.runfolder.output_folder`). Each ``probe causal`` folder given
+(``causal``) adds the section "Decodable versus used" (:func:`probing.causal.report_section`:
+its figure, one plain sentence per model and layer range, its table) before the setup; a folder
+that is not a finished ``probe causal`` run is refused first, in one line.
 
 Example:
     >>> display, numbers = table6(sweep_result)
@@ -51,6 +57,8 @@ from affprobe.io import write_text
 from affprobe.kinds import PROBE_REPORT
 from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
+from probing.causal.outputs import FIGURE_FILE as CAUSAL_FIGURE
+from probing.causal.outputs import finished_record, plot_causal, report_section
 from probing.comparability import check_extraction, differences, mixed_note, recorded_extraction
 from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
@@ -396,6 +404,9 @@ def report(
     source: SweepResult | str | os.PathLike[str] | Sequence[SweepResult | str | os.PathLike[str]],
     out: str | os.PathLike[str],
     config: ReportConfig | None = None,
+    *,
+    overwrite: bool = False,
+    causal: Sequence[str | os.PathLike[str]] = (),
     **provenance: Any,
 ) -> Path:
     """Write plots, tables and ``REPORT.md`` for the sweep(s) ``source`` into ``out``.
@@ -405,6 +416,9 @@ def report(
             results), combined with :func:`~probing.results.load_sweep`.
         out: the report folder (created).
         config: the probe of Fig. 5 and Tab. 6, a note under the plots, the title.
+        overwrite: replace a finished report in ``out`` (without it, such a folder is
+            refused: ``--overwrite``).
+        causal: ``probe causal`` output folders, each a section "Decodable versus used".
         provenance: extra entries for the report's ``run.json``.
 
     Returns:
@@ -413,10 +427,39 @@ def report(
     config = (config or ReportConfig()).validate()
     tables = load_sweep(source)
     check_report_source(tables, config)
-    with output_folder(out, PROBE_REPORT) as folder:
+    readouts = causal_records(causal)
+    with output_folder(out, PROBE_REPORT, overwrite=overwrite) as folder:
         folders = [None if f is None else str(f) for f in tables.folders]
-        mark_folder(folder, PROBE_REPORT, config, results=folders, **provenance)
-        return write_report(tables, folder, config)
+        mark_folder(folder, PROBE_REPORT, config, results=folders,
+                    causal=[causal_provenance(f, r) for f, r in readouts], **provenance)
+        return write_report(tables, folder, config, causal=[f for f, _ in readouts])
+
+
+def causal_records(folders: Sequence[str | os.PathLike[str]]
+                   ) -> list[tuple[Path, dict[str, Any]]]:
+    """Each ``probe causal`` folder with its ``run.json``, checked to be a finished run whose
+    ``causal.csv`` is the one it recorded (:func:`probing.causal.outputs.finished_record`)."""
+    if isinstance(folders, (str, os.PathLike)):
+        folders = [folders]
+    return [(Path(folder), finished_record(folder)) for folder in folders]
+
+
+def causal_provenance(folder: Path, record: dict[str, Any]) -> dict[str, Any]:
+    """What a report's ``run.json`` records of a ``probe causal`` folder it shows."""
+    return {"path": str(folder), "config": record.get("config", {}),
+            "store": record.get("store", {}), "model": record.get("model", {}),
+            "tables": record.get("tables", {})}
+
+
+def causal_sections(out: Path, folders: Sequence[Path], note: str | None = None) -> list[str]:
+    """Draw each ``probe causal`` folder's figure into ``out`` (``causal.png``, then
+    ``causal_2.png``, ...) and return its section of ``REPORT.md`` (``note`` under the figure)."""
+    sections = []
+    for k, folder in enumerate(folders):
+        name = CAUSAL_FIGURE if k == 0 else f"{Path(CAUSAL_FIGURE).stem}_{k + 1}.png"
+        plot_causal(folder, path=out / name)
+        sections.append(report_section(folder, figure=name, heading="##", note=note, root=out))
+    return sections
 
 
 def check_report_source(tables: SweepResult, config: ReportConfig) -> None:
@@ -469,9 +512,12 @@ def _report_tables(
     return out
 
 
-def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
+def write_report(tables: SweepResult, out: Path, config: ReportConfig,
+                 causal: Sequence[Path] = (), causal_note: str | None = None) -> Path:
     """Write the plots, tables and ``REPORT.md`` into ``out``, a folder its command opened
-    (:func:`report`, or ``probe run`` for its own folder). Returns the path of ``REPORT.md``."""
+    (:func:`report`, or ``probe run`` for its own folder); ``causal``: finished ``probe causal``
+    folders, each a section before the setup (:func:`causal_sections`). Returns the path of
+    ``REPORT.md``."""
     for folder in (out, out / "tables"):
         if folder.is_dir():
             remove_temporaries(folder)
@@ -508,6 +554,8 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig) -> Path:
     if len(figures) > 2:
         md += ["## More plots", ""] + [f"![{alt}]({name})" for name, alt in figures[2:]]
         md += [*under, ""]
+    for section in causal_sections(out, causal, causal_note):
+        md += [section.rstrip("\n"), ""]
     md += ["## Setup", "", *_setup_lines(tables, out), ""]
     md += [
         "Tables as Markdown, CSV and LaTeX are in `tables/`; the sweep's own CSVs "

@@ -56,6 +56,7 @@ from probing.record_checks import check_seal, check_types, seal
 from probing.stats import mean_std, paired_bootstrap_ci, paired_permutation_pvalue
 from probing.store import SAMPLE_SET_KEYS, check_record, data_record
 from probing.sweep_tables import CONTROL_METRICS, METRICS, check_tables
+from probing.vocab import missing_input
 
 DELTA_CONDITIONS: tuple[str, str] = ("full", "instruction_only")
 TABLES: tuple[str, ...] = ("results", "summary", "delta")
@@ -188,7 +189,7 @@ def read_table(data: bytes) -> pd.DataFrame:
 
 
 def _rerun(folder: Path) -> str:
-    return f"run `probe sweep` again with --out {folder}"
+    return f"run `probe sweep` again with --out {folder} --overwrite"
 
 
 def _check_run_record(run: Any, file: Path) -> None:
@@ -239,6 +240,9 @@ def _check_numbers(run: dict[str, Any], file: Path, fix: str) -> None:
 def _read_folder(folder: Path) -> SweepResult:
     """A sweep folder's tables, each checked against the size and digest ``run.json`` records."""
     run_file = folder / RUN_FILE
+    if not folder.exists():
+        raise FileNotFoundError(missing_input(folder, "sweep folder",
+                                              "probe sweep --store STORE --out"))
     if not run_file.exists():
         raise FileNotFoundError(f"{run_file} is missing: {folder} is not a sweep output folder")
     run = read_json(run_file, fix=_rerun(folder))

@@ -294,9 +294,10 @@ def _write(router: Router, folder: Path) -> Path:
     return folder
 
 
-def save_router(router: Router, out: str | os.PathLike[str]) -> Path:
-    """Write a router built in memory (e.g. with weights set by hand) as a router folder."""
-    with output_folder(out, PROBE_ROUTER) as folder:
+def save_router(router: Router, out: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Write a router built in memory (e.g. with weights set by hand) as a router folder;
+    ``overwrite`` replaces a router already in ``out`` (else such a folder is refused)."""
+    with output_folder(out, PROBE_ROUTER, overwrite=overwrite) as folder:
         mark_folder(folder, PROBE_ROUTER, {"source": "save_router: a router built in memory"},
                     model=router.model)
         return _write(router, folder)
@@ -400,10 +401,13 @@ def fit_router(
     store: str | os.PathLike[str] | Store,
     out: str | os.PathLike[str],
     config: RouterConfig | None = None,
+    *,
+    overwrite: bool = False,
 ) -> Router:
     """Fit a router on ``store`` (its ``full`` states at ``config.layer``, or at the layer
     :func:`~probing.layer_choice.choose_layer` picks on validation phrasings for ``best``) and
-    write it to ``out`` (new, empty, or a ``probe router`` folder); returns the fitted router.
+    write it to ``out`` (new, empty, or with ``overwrite`` a ``probe router`` folder, whose
+    router it replaces); returns the fitted router.
 
     The store's files are verified (sizes and SHA-256) before anything is fitted, and the
     folder's records (``run.json``, the weights, ``router.json``) are written only once the
@@ -411,7 +415,7 @@ def fit_router(
     """
     config = (config or RouterConfig()).validate()
     fit = _plan_fit(store if isinstance(store, Store) else open_store(store), config)
-    with output_folder(out, PROBE_ROUTER) as folder:
+    with output_folder(out, PROBE_ROUTER, overwrite=overwrite) as folder:
         fit.store.verify(["full"])
         with torch_threads(default_threads(resolve_device(config.device),
                                            int(fit.entries["hidden_size"]), few_cores=True)):

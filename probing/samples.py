@@ -279,14 +279,17 @@ def default_instructions() -> list[Any]:
 
 
 def pick_image_set(
-    images: str | os.PathLike[str] | Mapping[str, Sequence[Any]] | None, per_category: int = 4
+    images: str | os.PathLike[str] | Mapping[str, Sequence[Any]] | None, per_category: int = 4,
+    *, progress: bool = False,
 ) -> dict[str, list[Path]]:
     """``{category: [paths]}``: a ready mapping as given, ``per_category`` images of every
-    category picked from a UMD-layout folder, or from the embedded synthetic set for None."""
+    category picked from a UMD-layout folder, or from the embedded synthetic set for None
+    (:func:`affprobe.synth.default_image_root`: rendered on first use, saying so, with a bar
+    if ``progress``)."""
     if isinstance(images, Mapping):
         return {c: [Path(p) for p in paths] for c, paths in images.items()}
     if images is None:
-        return pick_images(default_image_root(), per_category=per_category, seed=0)
+        return pick_images(default_image_root(progress), per_category=per_category, seed=0)
     root = Path(images).expanduser()
     if not root.is_dir():
         raise FileNotFoundError(f"image folder {root} not found")

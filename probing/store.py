@@ -41,6 +41,7 @@ from affprobe.errors import CorruptFileError
 from affprobe.io import atomic_path, read_json, write_json
 from probing.record_checks import SEAL_KEY, check_seal, check_types, seal
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition
+from probing.vocab import missing_input
 
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
@@ -279,6 +280,8 @@ def open_store(path: str | os.PathLike[str]) -> Store:
     (:func:`check_listing`), and every file the manifest records must have the recorded size (a
     cheap check; :meth:`Store.verify` also compares the digests)."""
     path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(missing_input(path, "activation store", "probe extract --out"))
     manifest_file, index_file = path / MANIFEST_FILE, path / INDEX_FILE
     for file in (manifest_file, index_file):
         if not file.exists():

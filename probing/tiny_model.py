@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
@@ -57,6 +58,9 @@ CHAT_TEMPLATE = (
 )
 
 RECIPE_FILE = "affprobe_tiny.json"
+
+#: The steps of :func:`build_tiny_model`, as its progress bar names them.
+BUILD_STEPS = ("tokenizer", "weights", "files")
 
 
 @dataclass(frozen=True)
@@ -192,24 +196,33 @@ def _config(spec: TinySpec, ids: dict[str, int]):
 
 
 def build_tiny_model(
-    out_dir: str | os.PathLike[str], spec: TinySpec = TinySpec(), corpus: list[str] | None = None
+    out_dir: str | os.PathLike[str], spec: TinySpec = TinySpec(), corpus: list[str] | None = None,
+    *, progress: bool = False,
 ) -> Path:
     """Write a random Qwen3-VL checkpoint described by ``spec`` into ``out_dir`` (atomically).
 
     ``corpus`` (default: :func:`tokenizer_corpus`) is the text the tokenizer is trained on.
-    The same spec and corpus give byte-identical files.
+    The same spec and corpus give byte-identical files. ``progress`` shows a bar over the
+    build's steps (tokenizer, weights, files).
     """
     import torch
+    from tqdm.auto import tqdm
     from transformers import Qwen3VLForConditionalGeneration
     from transformers.utils import logging as hf_logging
 
     out_dir = Path(out_dir)
+    steps = tqdm(BUILD_STEPS, desc="build tiny model", unit="step", disable=not progress)
+    steps.set_postfix_str(BUILD_STEPS[0])
     corpus = tokenizer_corpus() if corpus is None else list(corpus)
     processor, ids = _processor(spec, corpus)
+    steps.update()
+    steps.set_postfix_str(BUILD_STEPS[1])
     config = _config(spec, ids)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec.seed)
         model = Qwen3VLForConditionalGeneration(config).eval()
+    steps.update()
+    steps.set_postfix_str(BUILD_STEPS[2])
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -228,17 +241,28 @@ def build_tiny_model(
         if out_dir.exists():
             shutil.rmtree(out_dir)
         os.replace(tmp, out_dir)
+        steps.update()
     finally:
+        steps.close()
         if tmp.exists():
             shutil.rmtree(tmp)
     return out_dir
 
 
-def ensure_tiny_model(name: str = "tiny", root: str | os.PathLike[str] | None = None) -> Path:
+def build_notice(name: str, folder: str | os.PathLike[str]) -> str:
+    """The line :func:`ensure_tiny_model` prints when it starts building ``name`` into
+    ``folder``."""
+    return f"building the tiny model {name!r} in {folder} (once: later runs reuse it)"
+
+
+def ensure_tiny_model(name: str = "tiny", root: str | os.PathLike[str] | None = None, *,
+                      progress: bool = False) -> Path:
     """The folder of the registry's tiny model ``name``, built on first use.
 
-    ``root`` defaults to ``cache_dir()/models``. Concurrent first uses (e.g. torchrun ranks)
-    are safe: each builds into its own temporary folder and the first rename wins.
+    ``root`` defaults to ``cache_dir()/models``. The build says so in one line on stderr
+    (:func:`build_notice`: the name and the folder); ``progress`` adds a bar over its steps.
+    Concurrent first uses (e.g. torchrun ranks) are safe: each builds into its own temporary
+    folder and the first rename wins.
     """
     if name not in TINY_SPECS:
         raise ValueError(f"unknown tiny model {name!r}; expected one of {', '.join(TINY_SPECS)}")
@@ -247,7 +271,8 @@ def ensure_tiny_model(name: str = "tiny", root: str | os.PathLike[str] | None = 
     if (target / RECIPE_FILE).exists():
         return target
     tmp_target = folder / f".{name}.build-{os.getpid()}"
-    build_tiny_model(tmp_target, TINY_SPECS[name])
+    print(build_notice(name, target), file=sys.stderr, flush=True)
+    build_tiny_model(tmp_target, TINY_SPECS[name], progress=progress)
     try:
         os.rename(tmp_target, target)
     except OSError:  # another process finished first: keep its copy

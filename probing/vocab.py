@@ -18,6 +18,8 @@ Example:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 #: How a layer's states are pooled over the prompt: its last token (the paper's) or the mean.
 POOLS: tuple[str, ...] = ("last", "mean")
 #: The probe kinds: the linear softmax of Eq. 4 and the 512-unit MLP.
@@ -46,3 +48,25 @@ def at_least(name: str, value: float | None, low: float, *, strict: bool = False
     if value < low or (strict and value == low):
         relation = ">" if strict else ">="
         raise ValueError(f"{name} must be {relation} {low}, got {value}")
+
+
+#: The folder ``probe demo`` writes by default: ``stores/<model>/``, ``sweep/``, ``REPORT.md``.
+DEMO_FOLDER = "reports/demo"
+
+
+def missing_input(path: object, what: str, make: str) -> str:
+    """The one line for an input folder ``path`` that does not exist: it holds ``what`` (``an
+    activation store``), which the command ``make`` (``probe extract --out``) writes; a path
+    inside the demo's folder (:data:`DEMO_FOLDER`) says that ``probe demo`` makes it.
+
+    Example:
+        >>> missing_input("runs/a", "activation store", "probe extract --out").split("; ")[0]
+        'no activation store at runs/a'
+        >>> missing_input("reports/demo/stores/tiny", "sweep folder", "x").split("; ")[1]
+        '`probe demo` makes it (the demo writes reports/demo/)'
+    """
+    parts, demo = Path(str(path)).parts, Path(DEMO_FOLDER).parts
+    if any(parts[i:i + len(demo)] == demo for i in range(len(parts))):
+        return f"no {what} at {path}; `probe demo` makes it (the demo writes {DEMO_FOLDER}/)"
+    return (f"no {what} at {path}; make one with `{make} {path}` (the demo's: `probe demo`, "
+            f"into {DEMO_FOLDER}/)")

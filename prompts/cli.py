@@ -25,13 +25,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "prompts/instructions.v1.jsonl), print counts, diversity and hash; "
         "optionally export it as CSV or JSONL.",
     )
-    parser.add_argument("--file", type=Path, default=None,
+    parser.add_argument("--file", type=Path, default=None, metavar="FILE",
                         help="prompt set to check (.jsonl or .csv); default: the shipped set")
     parser.add_argument("--export", type=Path, default=None, metavar="FILE",
                         help="also write the set to FILE (.csv or .jsonl)")
-    parser.add_argument("--max-overlap", type=_fraction, default=MAX_PAIR_OVERLAP,
+    parser.add_argument("--max-overlap", type=_fraction, default=MAX_PAIR_OVERLAP, metavar="X",
                         help="near-duplicate threshold on within-pair token Jaccard overlap "
-                        "(default %(default)s)")
+                        "(default: %(default)s)")
     parser.set_defaults(func=run)
 
 

@@ -17,9 +17,9 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+from affprobe.cli_util import add_overwrite_flag
 from affprobe.config import add_config_arguments, config_from_arguments
 from affprobe.io import read_json
 from segmentation.config import EvalConfig, PredictConfig, ReportConfig
@@ -36,27 +36,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "pred/, gt/, examples/, isolation.csv for checkpoints).",
     )
     src = ev.add_argument_group("PNG folders")
-    src.add_argument("--pred", help="folder of predicted label PNGs (ids 0..7)")
-    src.add_argument("--gt", help="folder of ground-truth label PNGs with the same names")
+    src.add_argument("--pred", metavar="DIR", help="folder of predicted label PNGs (ids 0..7)")
+    src.add_argument("--gt", metavar="DIR",
+                     help="folder of ground-truth label PNGs with the same names")
     ck = ev.add_argument_group("checkpoint")
-    ck.add_argument("--checkpoint", help="training run folder (segment train --out)")
-    ck.add_argument("--data", help="UMD-layout folder (real or synthetic)")
-    ev.add_argument("--out", help="output folder (default for checkpoints: RUN/eval-SPLIT)")
+    ck.add_argument("--checkpoint", metavar="DIR", help="training run folder (segment train --out)")
+    ck.add_argument("--data", metavar="DIR", help="UMD-layout folder (real or synthetic)")
+    ev.add_argument("--out", metavar="DIR",
+                    help="output folder (default for checkpoints: RUN/eval-SPLIT)")
+    add_overwrite_flag(ev)
     ev.set_defaults(func=run_eval, spec=add_config_arguments(ev, EvalConfig))
 
     pr = subparsers.add_parser(
         "predict",
         help="predict on images of any size: grasp packets (JSON), overlays, contact sheets",
-        description="Print the grasp packets (Eq. 2) of each image as JSON (one object for one "
-        "image file, else {\"images\": [...]}); with --out, write per image an overlay PNG (masks "
-        "and the normal as an arrow at the contact point), the label map and the JSON, and "
-        "contact-sheet pages. Without --depth a packet has the 2-D contact point and the normal.",
+        description="Predict the affordance maps, normals and grasp packets (Eq. 2) of each "
+        "image (colour or greyscale, 8 or 16 bits, turned upright by EXIF; transparency on "
+        "gray) and print a line per image and a summary. With --out, write per image an "
+        "overlay PNG (each packet's mask in its class colour, the contact point, the normal as "
+        "an arrow), the label map and the packets as JSON, contact-sheet pages, and "
+        "failures.csv. Every image is read before the model loads; the unreadable ones are "
+        "listed (exit 1) and the others predicted. Without --depth a packet has the 2-D "
+        "contact point and the normal; without --intrinsics an image that is not 4:3 gets no "
+        "3-D point.",
     )
-    pr.add_argument("image", nargs="+", help="RGB image files, or folders of images")
-    pr.add_argument("--checkpoint", required=True, help="training run folder")
-    pr.add_argument("--depth", help="depth of a single image: uint16 PNG in millimetres, or "
-                                    ".npy in metres")
-    pr.add_argument("--out", help="folder for the overlays, label maps, JSON and contact sheets")
+    pr.add_argument("image", nargs="+", metavar="IMAGE|DIR",
+                    help="image files, or folders of images (not recursive)")
+    pr.add_argument("--checkpoint", required=True, metavar="DIR",
+                    help="training run folder (segment train --out)")
+    pr.add_argument("--depth", metavar="FILE", help="depth of a single image: uint16 PNG in "
+                                                    "millimetres, or .npy in metres")
+    pr.add_argument("--out", metavar="DIR",
+                    help="folder for the overlays, label maps, packets JSON, contact sheets and "
+                         "failures.csv (default: write nothing, print only)")
+    add_overwrite_flag(pr)
     pr.set_defaults(func=run_predict, spec=add_config_arguments(pr, PredictConfig))
 
     rp = subparsers.add_parser(
@@ -73,8 +86,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="LABEL=DIR[,DIR...]",
         help="a labelled model and its evaluation folder(s); repeatable",
     )
-    rp.add_argument("--out", required=True, help="output folder")
-    rp.add_argument("--examples-from", help="evaluation folder whose examples/ feed Fig. 4")
+    rp.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_overwrite_flag(rp)
+    rp.add_argument("--examples-from", metavar="DIR",
+                    help="evaluation folder whose examples/ feed Fig. 4 (default: the first "
+                         "evaluation that has examples)")
     rp.add_argument("--isolation", action="append", metavar="REGIME=DIR",
                     help="Tab. 5: the evaluation of an isolation regime; repeatable")
     rp.add_argument("--backbone-ablation", action="append", metavar="ROLE=DIR",
@@ -103,9 +119,11 @@ def run_eval(args: argparse.Namespace) -> int:
         raise ValueError("--checkpoint and --data go together")
     config = config_from_arguments(args.spec, args)
     if folders:
-        result = evaluate_folders(args.pred, args.gt, args.out, config)
+        result = evaluate_folders(args.pred, args.gt, args.out, config,
+                                  overwrite=args.overwrite)
     else:
-        result = evaluate_checkpoint(args.checkpoint, args.data, args.out, config)
+        result = evaluate_checkpoint(args.checkpoint, args.data, args.out, config,
+                                     overwrite=args.overwrite)
     print(per_class_markdown(result.per_class, result.summary), end="")
     normals = result.summary.get("normals")
     if normals:
@@ -126,17 +144,32 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    from segmentation.contact_sheet import packet_text  # lazy: as above
+    from segmentation.predict import FAILURES, iter_predictions  # lazy: torch, as above
 
-    from segmentation.predict import iter_predictions  # lazy: torch, as above
-
-    single = len(args.image) == 1 and Path(args.image[0]).is_file()
-    results = iter_predictions(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
-                               config=config_from_arguments(args.spec, args))
-    shown = [result.as_dict() for result in results]
-    json.dump(shown[0] if single else {"images": shown}, sys.stdout, indent=2)
-    print()
-    return 0
+    run = iter_predictions(args.checkpoint, args.image, depth=args.depth, out_dir=args.out,
+                           config=config_from_arguments(args.spec, args),
+                           overwrite=args.overwrite)
+    if run.failures:
+        where = "the summary lists" if run.out is None else f"{run.out / FAILURES} lists"
+        first = run.failures[0]
+        print(f"segment predict: warning: {len(run.failures)} of {run.total} images cannot be "
+              f"predicted ({first.line()}); the others are, and {where} every one",
+              file=sys.stderr)
+    for warning in run.warnings:
+        print(f"segment predict: warning: {warning}", file=sys.stderr)
+    for result in run:
+        if result.skipped:
+            text = result.skipped
+        else:
+            text = "; ".join(packet_text(p, result.note(p)) for p in result.packets) or \
+                "no class above tau"
+        where = f" -> {result.files['packets']}" if "packets" in result.files else ""
+        print(f"{result.image}: {text}{where}", flush=True)
+    if run.sheets:
+        print("contact sheets: " + ", ".join(map(str, run.sheets)))
+    print(run.summary())
+    return 1 if run.failures else 0
 
 
 def parse_run(text: str) -> tuple[str, list[str]]:
@@ -178,7 +211,8 @@ def run_report(args: argparse.Namespace) -> int:
     written = write_report(runs, args.out, isolation=isolation or None,
                            backbones=backbones or None, normals_audit=audit,
                            examples_from=args.examples_from,
-                           config=config_from_arguments(args.spec, args))
+                           config=config_from_arguments(args.spec, args),
+                           overwrite=args.overwrite)
     for name in sorted(written):
         print(written[name])
     return 0

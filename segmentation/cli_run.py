@@ -43,8 +43,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "and write the report. Its numbers say nothing about DINOv2 or UMD.",
     )
     d.add_argument("--out", default="reports/segmentation-demo", metavar="DIR",
-                   help="report folder (default reports/segmentation-demo)")
-    d.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+                   help="report folder, written again on every demo (default: "
+                        "reports/segmentation-demo)")
+    d.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                   help="show the progress bars; the results print either way (default: "
+                        "--progress)")
     d.set_defaults(func=_demo)
 
 
@@ -59,7 +62,7 @@ def _demo(args: argparse.Namespace) -> int:
     from segmentation.protocol import demo, demo_config  # lazy: torch, as above
 
     start = time.perf_counter()
-    path = demo(args.out, progress=not args.no_progress)
+    path = demo(args.out, progress=args.progress)
     print(f"wrote {path} in {time.perf_counter() - start:.0f} s; trained runs in "
           f"{demo_config(args.out).out}")
     return 0

@@ -13,15 +13,12 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from affprobe.cli_util import add_overwrite_flag, given, record_given
 from affprobe.config import ConfigSpec, add_config_arguments, config_from_arguments
 from affprobe.distributed import is_main_process
 from affprobe.io import write_json
 from segmentation.config import AuditConfig, DataConfig, ModelConfig, NormalsConfig, TrainConfig
 from segmentation.run_config import stored_config
-
-#: argparse default of the ``train`` flags, so that ``--resume`` can tell the flags given
-#: (which override the stored run's settings) from the ones left out.
-_NOT_GIVEN = object()
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,10 +39,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         others = set().union(*names.values()) - own
         spec.leaves += add_config_arguments(groups[title], TrainConfig, exclude=others).leaves
     groups["run"].add_argument("--stop-after", type=int, metavar="EPOCH",
-                               help="stop after this epoch (continue later with --resume)")
-    groups["run"].add_argument("--no-progress", action="store_true",
-                               help="hide the progress bars")
-    p.set_defaults(func=_train, spec=spec, **{leaf.dest: _NOT_GIVEN for leaf in spec.leaves})
+                               help="stop after this epoch (continue later with --resume) "
+                                    "(default: train every epoch of the schedule)")
+    groups["run"].add_argument("--progress", action=argparse.BooleanOptionalAction,
+                               default=True, help="show the progress bars; the per-epoch "
+                                                  "lines print either way (default: --progress)")
+    _defaults_on_resume(p, spec)
+    p.set_defaults(func=_train, spec=spec)
 
     n = subparsers.add_parser(
         "normals",
@@ -53,21 +53,50 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Normals from depth (Sec. 4.3): 5-px median that keeps holes, cross product "
         "of finite differences, oriented towards the camera.",
     )
-    n.add_argument("depth", help="uint16 millimetre depth PNG (UMD layout)")
-    n.add_argument("--out", required=True, help="output folder")
+    n.add_argument("depth", metavar="FILE", help="uint16 millimetre depth PNG (UMD layout)")
+    n.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_overwrite_flag(n)
     n.set_defaults(func=_normals, spec=add_config_arguments(n, NormalsConfig))
 
     a = subparsers.add_parser(
-        "normals-audit", help="audit depth-derived normals (raw vs filtered; vs exact if synthetic)"
+        "normals-audit",
+        help="audit depth-derived normals (raw vs filtered; vs exact if synthetic)",
+        description="Audit the normals computed from depth (Sec. 4.3) on a sample of a UMD "
+        "folder's frames: the neighbour consistency of the raw and the median-filtered field "
+        "and, for a synthetic set, their angular error against its exact normals. Prints the "
+        "figures; --out FILE also writes them as JSON (for segment report --normals-audit).",
     )
-    a.add_argument("--data", required=True, help="UMD-layout folder")
-    a.add_argument("--out", help="write the figures as JSON here")
+    a.add_argument("--data", required=True, metavar="DIR", help="UMD-layout folder")
+    a.add_argument("--out", metavar="FILE",
+                   help="write the figures as JSON to this file (default: print only)")
     a.set_defaults(func=_audit, spec=add_config_arguments(a, AuditConfig))
 
-    c = subparsers.add_parser("curves", help="Fig. 2 validation curves of one or more runs")
-    c.add_argument("runs", nargs="+", help="run folders (each with metrics.csv)")
-    c.add_argument("--out", required=True, help="PNG file")
+    c = subparsers.add_parser(
+        "curves", help="Fig. 2 validation curves of one or more runs",
+        description="Draw Fig. 2 (validation loss, mean IoU at 0.5 and the normal angular "
+        "error against the epoch) of one or more training runs, each from its metrics.csv, "
+        "into one PNG file; a run is labelled by its folder's name.")
+    c.add_argument("runs", nargs="+", metavar="DIR",
+                   help="training run folders (each with metrics.csv)")
+    c.add_argument("--out", required=True, metavar="FILE", help="the PNG file to write")
     c.set_defaults(func=_curves)
+
+
+def _defaults_on_resume(parser: argparse.ArgumentParser, spec: ConfigSpec) -> None:
+    """Record which generated flags are given (:func:`affprobe.cli_util.record_given`), and
+    say in each one's help that --resume keeps the run's value when it is not."""
+    dests = {leaf.dest for leaf in spec.leaves}
+    record_given(parser, dests)
+    for action in parser._actions:
+        if action.dest not in dests:
+            continue
+        if action.dest in ("out", "resume") or action.help is None:
+            continue
+        if "(default: " in action.help:
+            action.help = action.help.replace("(default: ", "(default: the run's value with "
+                                              "--resume, else ", 1)
+        else:
+            action.help += " (default: the run's value with --resume)"
 
 
 def train_config(spec: ConfigSpec, args: argparse.Namespace) -> TrainConfig:
@@ -76,7 +105,7 @@ def train_config(spec: ConfigSpec, args: argparse.Namespace) -> TrainConfig:
     base = stored_config(args.out) if args.resume is True else TrainConfig()
     filled = argparse.Namespace(**vars(args))
     for leaf in spec.leaves:
-        if getattr(args, leaf.dest) is _NOT_GIVEN:
+        if leaf.dest not in given(args):
             value = base
             for name in leaf.path:
                 value = getattr(value, name)
@@ -88,7 +117,7 @@ def _train(args: argparse.Namespace) -> int:
     from segmentation.trainer import train  # lazy: torch; keeps `segment --help` fast
 
     config = train_config(args.spec, args)
-    run_dir = train(config, progress=not args.no_progress, stop_after=args.stop_after)
+    run_dir = train(config, progress=args.progress, stop_after=args.stop_after)
     if is_main_process():
         print(f"run folder: {run_dir}")
     return 0
@@ -97,7 +126,8 @@ def _train(args: argparse.Namespace) -> int:
 def _normals(args: argparse.Namespace) -> int:
     from segmentation.normals_writer import write_normals  # lazy: numpy and PIL, as above
 
-    written = write_normals(args.depth, args.out, config_from_arguments(args.spec, args))
+    written = write_normals(args.depth, args.out, config_from_arguments(args.spec, args),
+                            overwrite=args.overwrite)
     print(
         f"{written.png}: {written.valid_fraction:.1%} of pixels have a normal; "
         f"neighbour consistency {written.consistency_deg:.2f} deg"

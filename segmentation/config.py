@@ -43,7 +43,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from affprobe.config import check_numbers, nested, option, split_list
+from affprobe.config import (
+    Interval,
+    argument_type,
+    check_numbers,
+    device_option,
+    nested,
+    option,
+    split_list,
+)
 from affprobe.device import check_device, cuda_available
 from affprobe.taxonomy import affordance_id
 from affprobe.weights import check_pickle
@@ -76,6 +84,8 @@ DETECTORS: dict[str, str] = {
 REGIMES = ("oracle", "gdino-name", "gdino-generic")
 #: Every setting of ``isolation``: ``none`` (the raw image) and the regimes.
 ISOLATIONS = ("none", *REGIMES)
+#: The settings of ``isolation`` a prediction takes: a plain image has no ground-truth box.
+PREDICT_ISOLATIONS = ("none", "gdino-name", "gdino-generic")
 #: What a frame whose isolation fell back (no box, or an empty SAM mask) becomes: scored on its
 #: raw image (``raw``), or left out of the scores (``skip``; ``segment predict``: not predicted).
 ISOLATION_FALLBACKS = ("raw", "skip")
@@ -178,14 +188,29 @@ def check_run_device(device: str) -> None:
         _require(cuda_available(), f"device {device!r} requested but torch sees no CUDA device")
 
 
+#: The threshold's range: a pixel is in a mask where p > tau, so 0 would take every pixel and
+#: 1 none.
+TAU_INTERVAL = "(0, 1)"
+
+
 def _check_tau(tau: float) -> None:
-    _require(0.0 <= tau < 1.0, f"tau must be in [0, 1), got {tau} (--tau: a pixel is in a "
-                               "mask where p > tau)")
+    _require(tau in Interval.parse(TAU_INTERVAL), f"tau must be in {TAU_INTERVAL}, got {tau} "
+             "(--tau: a pixel is in a mask where p > tau)")
 
 
 def _check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
     _require(value in choices,
              f"unknown {name} {value!r}; expected one of {', '.join(map(str, choices))}")
+
+
+def check_predict_isolation(isolation: str) -> str:
+    """An ``isolation`` a prediction takes (:data:`PREDICT_ISOLATIONS`); ``oracle`` is refused
+    with why: it takes its box from the ground truth."""
+    _require(isolation != "oracle", "isolation 'oracle' takes its box from the ground truth, "
+             "which plain images lack; use gdino-name or gdino-generic (oracle is for segment "
+             "eval)")
+    _check_choice("isolation", isolation, PREDICT_ISOLATIONS)
+    return isolation
 
 
 def frame_size(root: str | os.PathLike[str]) -> tuple[int, int]:
@@ -203,15 +228,19 @@ class AugmentConfig:
     """Ranges of the random joint augmentation of training items (Eq. 16)."""
 
     rotate_deg: float = option(15.0, help="largest in-plane rotation, degrees",
-                               interval="[0, 180]")
-    flip_prob: float = option(0.5, help="probability of a horizontal flip", interval="[0, 1]")
-    scale_min: float = option(0.85, help="smallest zoom factor", interval="(0, 10]")
-    scale_max: float = option(1.2, help="largest zoom factor", interval="(0, 10]")
+                               interval="[0, 180]", metavar="DEG")
+    flip_prob: float = option(0.5, help="probability of a horizontal flip", interval="[0, 1]",
+                              metavar="P")
+    scale_min: float = option(0.85, help="smallest zoom factor", interval="(0, 10]", metavar="S")
+    scale_max: float = option(1.2, help="largest zoom factor", interval="(0, 10]", metavar="S")
     translate_frac: float = option(0.1, help="largest shift, as a fraction of the input size",
-                                   interval="[0, 1]")
-    brightness: float = option(0.2, help="largest relative brightness change", interval="[0, 1)")
-    contrast: float = option(0.2, help="largest relative contrast change", interval="[0, 1)")
-    saturation: float = option(0.2, help="largest relative saturation change", interval="[0, 1)")
+                                   interval="[0, 1]", metavar="FRAC")
+    brightness: float = option(0.2, help="largest relative brightness change", interval="[0, 1)",
+                               metavar="FRAC")
+    contrast: float = option(0.2, help="largest relative contrast change", interval="[0, 1)",
+                             metavar="FRAC")
+    saturation: float = option(0.2, help="largest relative saturation change", interval="[0, 1)",
+                               metavar="FRAC")
 
     def validate(self) -> AugmentConfig:
         check_numbers(self)  # every number finite and in its field's interval, first
@@ -226,27 +255,29 @@ class DataConfig:
     """How frames become items: crop, size, carve-out, normals and augmentation."""
 
     crop: int = option(448, help="centre crop of the frame, pixels (then resized to --size)",
-                       interval="[1, inf)")
+                       interval="[1, inf)", metavar="N")
     size: int = option(448, help="network input size, pixels (a multiple of the patch size)",
-                       interval="[1, inf)")
+                       interval="[1, inf)", metavar="N")
     seed: int = option(42, help="seed of the training run: initialisation, batch order and "
-                                "augmentation", interval=SEED_INTERVAL)
+                                "augmentation", interval=SEED_INTERVAL, metavar="SEED")
     split_seed: int = option(0, help="seed of the validation carve-out (and so of the class "
                                      "weights), fixed apart from --seed so that every seed "
-                                     "trains on the same frames", interval=SEED_INTERVAL)
+                                     "trains on the same frames", interval=SEED_INTERVAL,
+                             metavar="SEED")
     val_fraction: float = option(0.3, help="share of the official training frames held out "
-                                           "for validation")
+                                           "for validation", metavar="FRAC")
     median: int = option(DEFAULT_MEDIAN, help="median filter size of normals from depth "
-                                              "(0: none)", interval="[0, inf)")
+                                              "(0: none)", interval="[0, inf)", metavar="N")
     max_jump: float = option(DEFAULT_MAX_JUMP, help="largest depth step between neighbours of "
                                                     "one surface, relative to the depth",
-                             interval="(0, inf)")
+                             interval="(0, inf)", metavar="FRAC")
     intrinsics: tuple[float, ...] | None = option(
         None, help="fx,fy,cx,cy in pixels, fx, fy >= 1 (default: the folder's intrinsics.json, "
                    "else Kinect v1)", metavar="FX,FY,CX,CY")
     normals_source: str = option("depth", choices=NORMAL_SOURCES,
                                  help="depth (Sec. 4.3) or a synthetic set's exact normal files")
-    normals_cache: str = option("auto", help="auto (the affprobe cache), none, or a folder")
+    normals_cache: str = option("auto", help="auto (the affprobe cache), none, or a folder",
+                                metavar="auto|none|DIR")
     augment: bool = option(True, help="random joint augmentation of training items")
     augmentation: AugmentConfig = nested(AugmentConfig, prefix="aug-")
     max_frames: int | None = option(None, metavar="N",
@@ -272,7 +303,7 @@ class ModelConfig:
                        help="the decoder over frozen DINOv2, or the DeepLabV3 control")
     backbone: str = option("dinov2-base",
                            help="dinov2-base, dinov2-small, tiny, tiny-small, a local folder or "
-                                "a hub id")
+                                "a hub id", metavar="NAME|PATH|HUB_ID")
     allow_download: bool = option(False, help="fetch the backbone if it is not cached")
     allow_pickle: bool = option(False, help="load a backbone (or --deeplab-weights) stored only "
                                             "as pickled weights (.bin, .pt: they can run code "
@@ -280,7 +311,7 @@ class ModelConfig:
     no_normals: bool = option(False, help="segmentation only: no normal head, "
                                           "lambda_n = lambda_s = 0")
     taps: tuple[int, ...] = option(DEFAULT_TAPS, help="0-based backbone blocks tapped",
-                                   interval="[0, inf)")
+                                   interval="[0, inf)", metavar="LIST")
     tap_norm: bool = option(True, help="apply the backbone's final LayerNorm to every tap "
                                        "(default on: the taps DINOv2's own "
                                        "get_intermediate_layers(norm=True) gives and DPT / Depth "
@@ -288,16 +319,16 @@ class ModelConfig:
                                        "outputs")
     detail_channels: tuple[int, ...] = option((32, 64, 96, 128),
                                               help="widths of the spatial-detail encoder",
-                                              interval=WIDTH_INTERVAL)
+                                              interval=WIDTH_INTERVAL, metavar="LIST")
     proj_channels: int = option(256, help="width of each tap's 1x1 projection",
-                                interval=WIDTH_INTERVAL)
+                                interval=WIDTH_INTERVAL, metavar="N")
     fusion_channels: int = option(256, help="width of the fused tap features",
-                                  interval=WIDTH_INTERVAL)
+                                  interval=WIDTH_INTERVAL, metavar="N")
     decoder_channels: tuple[int, ...] = option((160, 112, 64, 32),
                                                help="widths of the fusion stages",
-                                               interval=WIDTH_INTERVAL)
+                                               interval=WIDTH_INTERVAL, metavar="LIST")
     normal_hidden: int = option(32, help="hidden width of the normal head",
-                                interval=WIDTH_INTERVAL)
+                                interval=WIDTH_INTERVAL, metavar="N")
     deeplab_weights: str | None = option(
         None, metavar="FILE",
         help="deeplabv3: a local torchvision DeepLabV3-ResNet50 or ResNet-50 state dict to start "
@@ -357,24 +388,26 @@ def _check_model(what: str, name: str, registry: dict[str, Any]) -> None:
 class TrainConfig(DataConfig, ModelConfig):
     """Every setting of a training run; the defaults are Tab. 1's."""
 
-    data: str = option("", help="UMD-layout folder (real UMD or affprobe synthetic scenes)")
-    out: str = option("", help="run folder", required=True)
-    epochs: int = option(25, help="epochs of the schedule", interval="[1, inf)")
-    batch_size: int = option(8, help="global batch size (split over the processes)")
+    data: str = option("", help="UMD-layout folder (real UMD or affprobe synthetic scenes)",
+                       metavar="DIR")
+    out: str = option("", help="run folder", required=True, metavar="DIR")
+    epochs: int = option(25, help="epochs of the schedule", interval="[1, inf)", metavar="N")
+    batch_size: int = option(8, help="global batch size (split over the processes)", metavar="N")
     lr: float = option(1e-4, help="AdamW peak learning rate", interval="(0, 1]")
-    weight_decay: float = option(1e-4, help="AdamW weight decay", interval="[0, 1]")
+    weight_decay: float = option(1e-4, help="AdamW weight decay", interval="[0, 1]", metavar="WD")
     warmup_epochs: float = option(2.0, help="linear warm-up, then cosine decay to 0",
-                                  interval="[0, inf)")
+                                  interval="[0, inf)", metavar="EPOCHS")
     lambda_n: float = option(5.0, help="weight of the normal cosine loss",
-                             interval=LOSS_WEIGHT_INTERVAL)
+                             interval=LOSS_WEIGHT_INTERVAL, metavar="W")
     lambda_s: float = option(0.5, help="weight of the edge-aware smoothness prior",
-                             interval=LOSS_WEIGHT_INTERVAL)
+                             interval=LOSS_WEIGHT_INTERVAL, metavar="W")
     gamma: float = option(10.0, help="image-edge sensitivity of the smoothness prior",
                           interval="[0, 1000]")
     weight_cap: float = option(DEFAULT_WEIGHT_CAP, help="cap of the class weights w_c",
-                               interval="(0, 1000]")
-    num_workers: int = option(2, help="data-loading worker processes", interval="[0, inf)")
-    device: str = option("auto", help="auto, cpu, cuda or cuda:N")
+                               interval="(0, 1000]", metavar="W")
+    num_workers: int = option(2, help="data-loading worker processes", interval="[0, inf)",
+                              metavar="N")
+    device: str = device_option("where the model trains")
     amp: bool = option(True, help="bf16 autocast on CUDA")
     curves: bool = option(True, help="draw curves.png (Fig. 2) after every epoch")
     resume: bool = option(False, help="continue the run in --out (flags not given keep the "
@@ -408,15 +441,16 @@ class IsolationConfig:
     """The models of object isolation (Sec. 6.3, Tab. 5; :mod:`segmentation.isolation`)."""
 
     segmenter: str = option("sam-vit-huge", help="SAM checkpoint: sam-vit-base, sam-vit-large, "
-                                                 "sam-vit-huge, a local folder or a hub id")
+                                                 "sam-vit-huge, a local folder or a hub id",
+                            metavar="NAME|PATH|HUB_ID")
     detector: str = option("grounding-dino-base",
                            help="Grounding DINO checkpoint of the gdino-* regimes: "
                                 "grounding-dino-tiny, grounding-dino-base, a local folder or a "
-                                "hub id")
+                                "hub id", metavar="NAME|PATH|HUB_ID")
     box_threshold: float = option(0.35, help="Grounding DINO keeps the boxes scoring above it",
-                                  interval="[0, 1)")
+                                  interval="[0, 1)", metavar="SCORE")
     gray: int = option(DEFAULT_GRAY, help="gray level (0-255, every channel) of the background",
-                       interval="[0, 255]")
+                       interval="[0, 255]", metavar="LEVEL")
     allow_download: bool = option(False, help="fetch a checkpoint that is not cached")
 
     def validate(self) -> IsolationConfig:
@@ -437,16 +471,17 @@ class EvalConfig:
     """
 
     beta2: float = option(0.3, help="beta^2 of the weighted F-measure", interval="(0, inf)")
-    tau: float = option(DEFAULT_TAU, help="Eq. (3) threshold on the sigmoid maps")
+    tau: float = option(DEFAULT_TAU, help="Eq. (3) threshold on the sigmoid maps",
+                        interval=TAU_INTERVAL)
     split: str = option("test", choices=SPLITS, help="split to evaluate")
     weights: str = option("best", choices=WEIGHTS, help="which weights of the run")
     normal_region: str = option("object", choices=NORMAL_REGIONS,
                                 help="pixels scored for normals: object (label > 0) or every "
                                      "pixel with a valid target normal")
-    batch_size: int = option(4, help="frames per forward pass", interval="[1, inf)")
-    device: str = option("cpu", help="cpu, cuda, cuda:N or auto")
+    batch_size: int = option(4, help="frames per forward pass", interval="[1, inf)", metavar="N")
+    device: str = device_option("where the model runs")
     examples: int = option(6, help="frames (one per tool) saved for the Fig. 4 grid",
-                           interval="[0, inf)")
+                           interval="[0, inf)", metavar="N")
     limit: int | None = option(None, metavar="N", help="evaluate only the first N images",
                                interval="[1, inf)")
     progress: bool = option(True, help="show progress bars")
@@ -485,26 +520,30 @@ class PredictConfig:
         None, metavar="FX,FY,CX,CY",
         help="the image's fx,fy,cx,cy in pixels, fx, fy >= 1 (default: Kinect v1, scaled to the "
              "image size)")
-    tau: float = option(DEFAULT_TAU, help="mask threshold of the packets (Eq. 2)")
-    device: str = option("cpu", help="cpu, cuda, cuda:N or auto")
+    tau: float = option(DEFAULT_TAU, help="mask threshold of the packets (Eq. 2)",
+                        interval=TAU_INTERVAL)
+    device: str = device_option("where the models run")
     weights: str = option("best", choices=WEIGHTS, help="which weights of the run")
     fit: str = option("auto", choices=FITS,
                       help="crop: the run's centre crop window (as in evaluation); square: the "
                            "largest centred square, resized to the run's input size; auto: crop "
                            "for images of the size of the run's frames, else square")
-    isolation: str = option("none", choices=ISOLATIONS,
+    isolation: str = option("none", parse=argument_type(check_predict_isolation),
+                            metavar="{" + ",".join(PREDICT_ISOLATIONS) + "}",
                             help="composite the object onto gray through a SAM mask first, its "
                                  "box from Grounding DINO prompted with --object-name "
                                  "(gdino-name) or a generic prompt (gdino-generic)")
     object_name: str | None = option(None, metavar="NAME",
-                                     help="the object's name, for --isolation gdino-name")
+                                     help="the object's name, for --isolation gdino-name (only "
+                                          "there)")
     isolation_fallback: str = option(
         "raw", choices=ISOLATION_FALLBACKS,
         help="an image whose isolation fell back (no box, or an empty SAM mask): raw: predicted "
              "on as it is; skip: not predicted (no packets; its JSON says why)")
     isolator: IsolationConfig = nested(IsolationConfig, prefix="")
     sheet_rows: int = option(8, help="images per contact-sheet page written with --out "
-                                     "(0: none)", interval="[0, inf)")
+                                     "(0: none)", interval="[0, inf)", metavar="N")
+    progress: bool = option(True, help="show a progress bar over the images (stderr)")
 
     def validate(self) -> PredictConfig:
         check_numbers(self)
@@ -514,14 +553,15 @@ class PredictConfig:
         _check_tau(self.tau)
         _check_choice("weights", self.weights, WEIGHTS)
         _check_choice("fit", self.fit, FITS)
-        _check_choice("isolation", self.isolation, ISOLATIONS)
+        check_predict_isolation(self.isolation)
         _check_choice("isolation_fallback", self.isolation_fallback, ISOLATION_FALLBACKS)
-        _require(self.isolation != "oracle", "isolation 'oracle' takes its box from the ground "
-                 "truth, which plain images lack; use gdino-name or gdino-generic (oracle is "
-                 "for segment eval)")
         _require(self.isolation != "gdino-name" or bool(self.object_name),
                  "isolation 'gdino-name' prompts Grounding DINO with the object's name; give "
                  "it with --object-name (object_name)")
+        _require(self.object_name is None or self.isolation == "gdino-name",
+                 f"--object-name {self.object_name!r} prompts Grounding DINO under --isolation "
+                 f"gdino-name only; with --isolation {self.isolation} it would be ignored: drop "
+                 "it, or pass --isolation gdino-name")
         self.isolator.validate()
         check_run_device(self.device)
         return self
@@ -531,8 +571,8 @@ class PredictConfig:
 class ReportConfig:
     """Settings of ``write_report`` / ``segment report``."""
 
-    max_examples: int = option(6, help="rows of the Fig. 4 grid")
-    title: str = option("Segmentation report", help="the heading of REPORT.md")
+    max_examples: int = option(6, help="rows of the Fig. 4 grid", metavar="N")
+    title: str = option("Segmentation report", metavar="TEXT", help="the heading of REPORT.md")
     note: str | None = option(None, metavar="TEXT",
                               help="a line shown under the heading and under every figure")
 
@@ -551,9 +591,11 @@ class NormalsConfig:
     intrinsics: tuple[float, ...] | None = option(
         None, metavar="FX,FY,CX,CY",
         help="fx,fy,cx,cy in pixels, fx, fy >= 1 (default: Kinect v1 525,525,320,240)")
-    median: int = option(DEFAULT_MEDIAN, help="median filter size (0: none)", interval="[0, inf)")
+    median: int = option(DEFAULT_MEDIAN, help="median filter size (0: none)", interval="[0, inf)",
+                         metavar="N")
     max_jump: float = option(DEFAULT_MAX_JUMP, help="largest depth step between neighbours of "
-                                                    "one surface, relative to the depth")
+                                                    "one surface, relative to the depth",
+                             metavar="FRAC")
 
     def validate(self) -> NormalsConfig:
         check_numbers(self)
@@ -569,9 +611,9 @@ class AuditConfig:
 
     split: str = option("train", choices=("train", "test", "all"), help="frames to audit")
     limit: int | None = option(50, metavar="N", help="a seeded sample of N frames (0: all)")
-    seed: int = option(0, help="seed of the frame sample", interval=SEED_INTERVAL)
+    seed: int = option(0, help="seed of the frame sample", interval=SEED_INTERVAL, metavar="SEED")
     median: int = option(DEFAULT_MEDIAN, help="median filter size of the filtered field",
-                         interval="[0, inf)")
+                         interval="[0, inf)", metavar="N")
     all_pixels: bool = option(False, help="all valid pixels, not only the annotated region")
     intrinsics: tuple[float, ...] | None = option(
         None, metavar="FX,FY,CX,CY",

@@ -27,8 +27,9 @@ Outputs of an evaluation folder:
 
 The folder is opened with :func:`affprobe.runfolder.output_folder` (owned by ``segment eval``,
 locked, checked for writability before the model loads) and marked before anything else is
-written; a redo removes the previous outputs first, and ``summary.json`` is written last, so a
-folder with a ``summary.json`` holds a complete evaluation.
+written; a folder of an earlier evaluation is refused unless ``overwrite`` (``--overwrite``)
+replaces it, which removes the previous outputs first, and ``summary.json`` is written last, so
+a folder with a ``summary.json`` holds a complete evaluation.
 
 Example:
     >>> result = evaluate_checkpoint(seg_run, synth_root, seg_out / "eval", split="val")
@@ -246,12 +247,15 @@ def evaluate_folders(
     gt_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str] | None = None,
     config: EvalConfig | None = None,
+    *,
+    overwrite: bool = False,
     **settings: Any,
 ) -> EvalResult:
     """Score a folder of predicted label PNGs against a folder of ground-truth PNGs.
 
     Every file must pair by name and size; ids must be in 0..7. Writes the outputs to
-    ``out_dir`` when given. ``config`` and/or ``settings`` (:class:`EvalConfig` fields, e.g.
+    ``out_dir`` when given (a folder of an earlier evaluation is replaced only with
+    ``overwrite``). ``config`` and/or ``settings`` (:class:`EvalConfig` fields, e.g.
     ``beta2=1.0``) set the protocol.
     """
     from tqdm import tqdm
@@ -265,7 +269,8 @@ def evaluate_folders(
     if config.limit is not None:
         pairs = pairs[: config.limit]
     extra = {"pred_dir": str(pred_dir), "gt_dir": str(gt_dir)}
-    folder = contextlib.nullcontext() if out_dir is None else output_folder(out_dir, SEGMENT_EVAL)
+    folder = (contextlib.nullcontext() if out_dir is None
+              else output_folder(out_dir, SEGMENT_EVAL, overwrite=overwrite))
     with folder as out:
         if out is not None:
             _start(out, config, **extra)
@@ -310,6 +315,8 @@ def evaluate_checkpoint(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str] | None = None,
     config: EvalConfig | None = None,
+    *,
+    overwrite: bool = False,
     **settings: Any,
 ) -> EvalResult:
     """Run a trained model over a split, export label PNGs, score them and the normals.
@@ -318,7 +325,8 @@ def evaluate_checkpoint(
     augmentation; the exported ground truth is the same crop, so both folders pair by name and
     size for the official scorer. ``config`` and/or ``settings`` (:class:`EvalConfig` fields:
     ``split``, ``weights``, ``device``, ``isolation``, ...) choose what is run; ``out_dir``
-    defaults to ``<run_dir>/eval-<split>`` (``eval-<split>-<isolation>`` with isolation).
+    defaults to ``<run_dir>/eval-<split>`` (``eval-<split>-<isolation>`` with isolation). A
+    folder of an earlier evaluation is replaced only with ``overwrite``.
 
     With ``isolation`` (``oracle``, ``gdino-name``, ``gdino-generic``) each full frame has its
     object composited onto gray before the crop (:class:`segmentation.isolation.IsolatedFrames`);
@@ -346,7 +354,7 @@ def evaluate_checkpoint(
         "size": train_config.size,
         "isolation": isolation_settings(config.isolation, config.isolator),
     }
-    with output_folder(out, SEGMENT_EVAL):
+    with output_folder(out, SEGMENT_EVAL, overwrite=overwrite):
         device = resolve_device(config.device)
         model, train_config = load_run(run_dir, device, config.weights)
         isolator = load_isolator(config.isolation, config.isolator, device)

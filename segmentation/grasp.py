@@ -19,6 +19,12 @@ For a task class ``c`` the dense outputs collapse to ``g_c = (p_c, n_c)``:
 
 An empty mask gives a packet with ``found=False`` and a message saying why.
 
+Without the camera's intrinsics, :func:`default_camera` gives Kinect v1's scaled to the image
+(:func:`default_intrinsics`). They stay isotropic (``fx = fy``) only for a 4:3 image; for any
+other aspect (a square 512 x 512 gets fx 420, fy 560) a point from them would be silently
+skewed, so the rule of both ``segment predict`` and ``affprobe act`` is: no 3-D point for such an
+image, and a note saying why and that ``--intrinsics`` gives one.
+
 Example:
     >>> import numpy as np
     >>> from segmentation.grasp import grasp_packet
@@ -40,9 +46,13 @@ import numpy as np
 from scipy import ndimage
 
 from affprobe.taxonomy import AFFORDANCES, NUM_AFFORDANCES, affordance_id
+from affprobe.umd import KINECT_V1, UMD_HEIGHT, UMD_WIDTH, Intrinsics
 from segmentation.config import DEFAULT_TAU
 
 DEFAULT_MAX_RADIUS = 7
+#: How far ``fx / fy`` of the Kinect v1 defaults scaled to an image may be from 1: beyond it the
+#: image is not 4:3 and, without ``--intrinsics``, its packets get no 3-D point.
+ISOTROPY_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -78,6 +88,34 @@ def intrinsics_tuple(intrinsics: Any) -> tuple[float, float, float, float]:
     raise ValueError(
         f"intrinsics: expected fx, fy, cx, cy (or a 3x3 matrix), got shape {list(arr.shape)}"
     )
+
+
+def default_intrinsics(height: int, width: int) -> Intrinsics:
+    """Kinect v1 intrinsics, scaled to a frame that is not 640 x 480 (per axis)."""
+    if (height, width) == (UMD_HEIGHT, UMD_WIDTH):
+        return KINECT_V1
+    return KINECT_V1.scaled(width / UMD_WIDTH, height / UMD_HEIGHT)
+
+
+def default_camera(height: int, width: int) -> tuple[tuple[float, float, float, float], str,
+                                                     str | None]:
+    """The intrinsics used without ``--intrinsics``: Kinect v1 scaled to the image, where they
+    came from, and why no 3-D point is given (None for a 4:3 image, where they stay isotropic).
+
+    >>> default_camera(240, 320)[2] is None
+    True
+    >>> default_camera(512, 512)[2]
+    'no --intrinsics and the image is not 4:3 (512x512): the Kinect v1 defaults would be \
+anisotropic (fx 420, fy 560); pass --intrinsics FX,FY,CX,CY for a 3-D point'
+    """
+    k = intrinsics_tuple(default_intrinsics(height, width))
+    source = f"default: Kinect v1 (525, 525, 320, 240) for 640x480, scaled to {width}x{height}"
+    if abs(k[0] / k[1] - 1.0) <= ISOTROPY_TOLERANCE:
+        return k, source, None
+    note = (f"no --intrinsics and the image is not 4:3 ({width}x{height}): the Kinect v1 "
+            f"defaults would be anisotropic (fx {k[0]:.4g}, fy {k[1]:.4g}); pass --intrinsics "
+            "FX,FY,CX,CY for a 3-D point")
+    return k, f"{source} (anisotropic: no 3-D point)", note
 
 
 def mask_centroid(mask: np.ndarray) -> tuple[int, int]:

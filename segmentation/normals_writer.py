@@ -49,19 +49,24 @@ class NormalsOutput:
 
 
 def write_normals(depth: str | os.PathLike[str], out: str | os.PathLike[str],
-                  config: NormalsConfig | None = None, **settings: Any) -> NormalsOutput:
+                  config: NormalsConfig | None = None, *, overwrite: bool = False,
+                  **settings: Any) -> NormalsOutput:
     """Write ``<stem>_normals.png`` and ``<stem>_normals.npy`` of the depth PNG ``depth`` into
     the folder ``out`` (``config`` and/or ``settings``: :class:`NormalsConfig` fields; the
-    intrinsics default to Kinect v1)."""
+    intrinsics default to Kinect v1). A folder of an earlier ``segment normals`` is replaced
+    (its normals files removed first) only with ``overwrite``."""
     config = configure(NormalsConfig, config, **settings)
     intrinsics = parse_intrinsics(config.intrinsics) if config.intrinsics else KINECT_V1
     depth_path = Path(depth)
     depth_map = read_depth(depth_path)
     normals, valid = normals_from_depth(depth_map, intrinsics, config.median, config.max_jump)
     stem = depth_path.name.removesuffix(".png").removesuffix("_depth")
-    with output_folder(out, SEGMENT_NORMALS) as folder:
+    with output_folder(out, SEGMENT_NORMALS, overwrite=overwrite) as folder:
         mark_folder(folder, SEGMENT_NORMALS, config, depth=str(depth_path),
                     intrinsics_used=intrinsics)
+        for pattern in ("*_normals.png", "*_normals.npy"):  # an earlier run's
+            for path in folder.glob(pattern):
+                path.unlink()
         png, npy = folder / f"{stem}_normals.png", folder / f"{stem}_normals.npy"
         with atomic_path(png) as tmp:
             Image.fromarray(normals_to_rgb(normals)).save(tmp, format="PNG")

@@ -64,12 +64,12 @@ class ProtocolConfig:
                        help="UMD-layout folder (real UMD or affprobe synthetic scenes)")
     out: str = option("", metavar="DIR", required=True,
                       help="the run folder: train/, eval/ and report/")
-    seeds: tuple[int, ...] = option((41, 42, 43), parse=int_list, metavar="S[,S]",
+    seeds: tuple[int, ...] = option((41, 42, 43), parse=int_list, metavar="LIST",
                                     help="seeds of the main model (reported as mean ± std)",
                                     interval=SEED_INTERVAL)
     ablation_seed: int = option(42, help="seed of the ablations (--no-normals, the DeepLabV3 "
                                          "control) and of the isolation evaluations",
-                                interval=SEED_INTERVAL)
+                                interval=SEED_INTERVAL, metavar="SEED")
     skip_ablations: bool = option(False, help="train and evaluate the main model's seeds only "
                                               "(no --no-normals run, ViT-S run or DeepLabV3 "
                                               "control)")
@@ -90,7 +90,8 @@ class ProtocolConfig:
         help=f"Tab. 5: also evaluate the seed-42 run with the object isolated, per regime "
              f"({', '.join(REGIMES)}; the paper's table is all three)")
     report_dir: str | None = option(None, metavar="DIR",
-                                    help="where the report goes (default: OUT/report)")
+                                    help="where the report goes, written again on every run "
+                                         "(default: OUT/report)")
     progress: bool = option(True, help="show progress bars")
     train: TrainConfig = nested(TrainConfig, prefix="",
                                 exclude=("data", "out", "seed", "arch", "no_normals", "resume"))
@@ -163,11 +164,13 @@ class ProtocolConfig:
 
 @dataclass(frozen=True)
 class Training:
-    """One planned training run: its folder name, report label and config."""
+    """One planned training run: its folder name, report label and config, and the title its
+    printed lines start with (``seed 41``, ``DeepLabV3 control (seed 42)``, ...)."""
 
     name: str
     label: str
     config: TrainConfig
+    title: str = ""
 
     @property
     def folder(self) -> Path:
@@ -188,21 +191,24 @@ def plan(config: ProtocolConfig) -> tuple[list[Training], list[Evaluation]]:
     """The trainings and evaluations of ``config``, in the order they run."""
     out = Path(config.out)
 
-    def training(name: str, label: str, seed: int, **settings) -> Training:
+    def training(name: str, label: str, title: str, seed: int, **settings) -> Training:
         settings.setdefault("deeplab_weights", None)
         run = dataclasses.replace(config.train, data=config.data, out=str(out / "train" / name),
                                   seed=seed, resume=False, **settings)
-        return Training(name, label, run)
+        return Training(name, label, run, title)
 
-    trainings = [training(f"seed{s}", MAIN_LABEL, s) for s in config.seeds]
+    trainings = [training(f"seed{s}", MAIN_LABEL, f"seed {s}", s) for s in config.seeds]
     s = config.ablation_seed
     if not config.skip_ablations:
-        trainings.append(training(f"no-normals-seed{s}", NO_NORMALS_LABEL, s, no_normals=True))
+        trainings.append(training(f"no-normals-seed{s}", NO_NORMALS_LABEL,
+                                  f"no-normals ablation (seed {s})", s, no_normals=True))
         if config.vit_s:
-            trainings.append(training(f"{VIT_S}-seed{s}", VIT_S_LABEL, s,
+            trainings.append(training(f"{VIT_S}-seed{s}", VIT_S_LABEL,
+                                      f"ViT-S ablation (seed {s})", s,
                                       backbone=config.small_backbone))
         trainings.append(training(
-            f"deeplabv3-seed{s}", CONTROL_LABEL, s, arch="deeplabv3", no_normals=True,
+            f"deeplabv3-seed{s}", CONTROL_LABEL, f"DeepLabV3 control (seed {s})", s,
+            arch="deeplabv3", no_normals=True,
             deeplab_weights=config.train.deeplab_weights,
             epochs=config.control_epochs or config.train.epochs))
     base = dataclasses.replace(config.eval, split="test", isolation="none",

@@ -51,6 +51,34 @@ def read_metrics(path: str | os.PathLike[str]) -> dict[str, list[float]]:
     return {key: [float(row[key]) for row in rows] for key in rows[0]}
 
 
+def _width_inches(ax: Any) -> float:
+    """The width of an axes in inches (as laid out now)."""
+    return ax.get_position().width * ax.get_figure().get_figwidth()
+
+
+def _tick_label_sizes(ax: Any) -> list[tuple[float, float]]:
+    """Width and height of each x tick label of ``ax``, points (measured in its font)."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import text_to_path
+
+    labels = ax.get_xticklabels()
+    font = FontProperties(size=labels[0].get_fontsize())
+    return [text_to_path.get_text_width_height_descent(label.get_text(), font, ismath=False)[:2]
+            for label in labels]
+
+
+def _widest_tick_label_inches(ax: Any) -> float:
+    return max(width for width, _ in _tick_label_sizes(ax)) / 72
+
+
+def _tick_labels_inches(ax: Any, rotation: float) -> float:
+    """How far below an axes its x tick labels reach, inches (ticks, padding, the tallest label
+    at ``rotation`` degrees)."""
+    angle = math.radians(rotation)
+    extent = max(w * math.sin(angle) + h * math.cos(angle) for w, h in _tick_label_sizes(ax))
+    return (extent + 3.5 + 3.5 + 4.0) / 72  # + tick length, label padding, a gap
+
+
 def _flat(axes: Any) -> list[Any]:
     return list(np.asarray(axes, dtype=object).ravel())
 
@@ -92,9 +120,13 @@ def plot_per_class(
 ) -> Any:
     """Fig. 3: per-class Jaccard bars of each measured model beside published M2F-AFF.
 
-    ``groups`` are :class:`segmentation.report.RunGroup` (``load_groups({label: [eval_dir]})``);
-    several summaries in a group draw their sample std (ddof 1) as error bars.
+    In an axes too narrow for the class names side by side they are slanted, so that they never
+    overlap. ``groups`` are :class:`segmentation.report.RunGroup`
+    (``load_groups({label: [eval_dir]})``); several summaries in a group draw their sample std
+    (ddof 1) as error bars.
     """
+    from matplotlib.transforms import ScaledTranslation
+
     fig, (ax,) = figure_and_axes(ax, width=9, height=3.6, layout=None)
     series = []
     for g in groups:
@@ -115,12 +147,21 @@ def plot_per_class(
             color=None if i < len(series) - 1 else "0.6",
         )
     ax.set_xticks(x, AFFORDANCES)
+    crowded = _widest_tick_label_inches(ax) + 0.1 > _width_inches(ax) / len(AFFORDANCES)
+    rotation = 30.0 if crowded else 0.0
+    if rotation:  # a narrow axes: slanted names do not collide
+        ax.tick_params(axis="x", labelrotation=rotation)
+        for label in ax.get_xticklabels():
+            label.set_horizontalalignment("right")
+            label.set_rotation_mode("anchor")
     ax.set_ylabel("Jaccard x100")
     ax.set_ylim(0, 100)
     ax.set_title("Per-class Jaccard (aff-seg-eval protocol)")
-    # Below the axes, so it hides none of the bars.
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2,
-              frameon=False)
+    # Below the axes and its class names (a fixed distance in inches, whatever the layout
+    # makes of the axes), so it hides none of the bars.
+    below = ScaledTranslation(0, -_tick_labels_inches(ax, rotation), fig.dpi_scale_trans)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 0),
+              bbox_transform=ax.transAxes + below, ncol=2, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     if path is not None:
         save_figure(fig, path, bbox_inches="tight")

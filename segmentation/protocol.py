@@ -48,11 +48,17 @@ import dataclasses
 import os
 from pathlib import Path
 
-from affprobe.errors import CorruptFileError
+from affprobe.errors import CorruptFileError, FolderOwnershipError
 from affprobe.io import cache_dir, read_json, sha256_json, write_json
-from affprobe.kinds import SEGMENT_RUN, SEGMENT_TRAIN
+from affprobe.kinds import SEGMENT_REPORT, SEGMENT_RUN, SEGMENT_TRAIN
 from affprobe.records import require
-from affprobe.runfolder import folder_kind, mark_folder, output_folder, read_run_record
+from affprobe.runfolder import (
+    folder_kind,
+    is_within,
+    mark_folder,
+    output_folder,
+    read_run_record,
+)
 from affprobe.synth import render_dataset
 from segmentation.config import EvalConfig, IsolationConfig, ReportConfig, TrainConfig, weights_file
 from segmentation.epochs import current
@@ -94,10 +100,11 @@ def _finished(training: Training) -> bool:
 
 def _train(training: Training, progress: bool) -> None:
     if _finished(training):
-        print(f"{training.folder}: trained, skipped", flush=True)
+        print(f"{training.title}: {training.folder} trained, skipped", flush=True)
         return
     started = training.folder.is_dir() and read_run_record(training.folder) is not None
-    train(dataclasses.replace(training.config, resume=started), progress=progress)
+    train(dataclasses.replace(training.config, resume=started), progress=progress,
+          label=training.title)
 
 
 def _weights_digest(evaluation: Evaluation) -> str:
@@ -126,7 +133,7 @@ def _evaluate(evaluation: Evaluation, out: Path, data: str) -> None:
         print(f"{evaluation.folder}: evaluated, skipped", flush=True)
         return
     result = evaluate_checkpoint(evaluation.training.folder, data, evaluation.folder,
-                                 evaluation.config)
+                                 evaluation.config, overwrite=True)  # the run's own folder
     if read_run_record(evaluation.folder).get("weights_sha256") != key["weights"]:  # changed
         raise CorruptFileError(
             f"{evaluation.training.folder / weights_file(evaluation.config.weights)}: changed "
@@ -159,6 +166,7 @@ def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Pat
     if progress is not None:
         config = dataclasses.replace(config, progress=progress)
     config.validate()
+    check_report_folder(config)
     trainings, evaluations = plan(config)
     with output_folder(config.out, SEGMENT_RUN) as out:
         mark_folder(out, SEGMENT_RUN, config,
@@ -172,6 +180,31 @@ def run_protocol(config: ProtocolConfig, *, progress: bool | None = None) -> Pat
         audit = _audit(config, out) if config.normals_audit else None
         written = _report(config, trainings, evaluations, audit)
     return written["REPORT.md"]
+
+
+def check_report_folder(config: ProtocolConfig) -> None:
+    """The report folder is the run's own, which every run writes again: inside the run
+    folder, new, or a report of this protocol's evaluations: each one it records is inside the
+    run folder, or is an ``eval/<name>`` folder of one of the planned evaluations (the run
+    folder moved or copied, the committed demo report regenerated on another machine). A report
+    of other evaluations is refused, before any training (``output_folder`` judges a folder of
+    another command)."""
+    folder, out = config.report_folder.absolute(), Path(config.out).absolute()
+    if is_within(folder, out) or not folder.is_dir() or folder_kind(folder) != SEGMENT_REPORT:
+        return
+    runs = (read_run_record(folder) or {}).get("runs")
+    recorded = [Path(d).absolute() for dirs in (runs.values() if isinstance(runs, dict) else ())
+                if isinstance(dirs, list) for d in dirs if isinstance(d, str)]
+    names = {e.name for e in plan(config)[1]}
+
+    def planned(path: Path) -> bool:
+        return is_within(path, out) or (path.parent.name == "eval" and path.name in names)
+
+    if recorded and all(map(planned, recorded)):
+        return
+    raise FolderOwnershipError(
+        f"report folder {config.report_folder} holds a `{SEGMENT_REPORT}` of evaluations "
+        f"outside {config.out}; choose another --report-dir, or delete that folder")
 
 
 def _report(config: ProtocolConfig, trainings: list[Training], evaluations: list[Evaluation],
@@ -199,7 +232,8 @@ def _report(config: ProtocolConfig, trainings: list[Training], evaluations: list
         backbones=backbones if "vit-s" in backbones else None,
         normals_audit=None if audit is None else {**audit,
                                                   "normals_source": config.train.normals_source},
-        examples_from=plain[0].folder, config=config.report)
+        examples_from=plain[0].folder, config=config.report,
+        overwrite=True)  # the run's own report, written again on every run
 
 
 # --- the demo -------------------------------------------------------------------------------

@@ -393,6 +393,7 @@ def write_report(
     normals_audit: Mapping[str, Any] | None = None,
     examples_from: str | os.PathLike[str] | None = None,
     config: ReportConfig | None = None,
+    overwrite: bool = False,
     **settings: Any,
 ) -> dict[str, Path]:
     """Write the tables (``.md``, ``.csv``, ``.tex``), the figures and ``REPORT.md``.
@@ -412,6 +413,8 @@ def write_report(
         examples_from: an evaluation folder whose ``examples/`` feed Fig. 4 (default: the
             first one that has examples).
         config, settings: a :class:`ReportConfig` and/or its fields.
+        overwrite: replace the outputs of an earlier report in ``out_dir`` (else such a folder
+            is refused).
 
     Returns the written paths by file name.
     """
@@ -434,7 +437,7 @@ def write_report(
     folders = [_folder(d) for dirs in runs.values() for d in dirs]
     if examples_from is None:
         examples_from = next((d for d in folders if d and (d / "examples").is_dir()), None)
-    with output_folder(out_dir, SEGMENT_REPORT) as out:
+    with output_folder(out_dir, SEGMENT_REPORT, overwrite=overwrite) as out:
         written: dict[str, Path] = {"run.json": mark_folder(
             out, SEGMENT_REPORT, config,
             runs={label: [str(_folder(d) or "(in memory)") for d in dirs]

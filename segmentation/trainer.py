@@ -187,13 +187,16 @@ def _save_failed(err: OSError, run_dir: Path, epoch: int) -> AffprobeError:
                          f"--out {run_dir}`")
 
 
-def train(config: TrainConfig, progress: bool = True, stop_after: int | None = None) -> Path:
+def train(config: TrainConfig, progress: bool = True, stop_after: int | None = None, *,
+          label: str | None = None) -> Path:
     """Train (or, with ``config.resume``, continue) a run; return the run folder.
 
     The config is validated first, then the run folder is opened (ownership, lock,
     writability) before any model loads. ``stop_after`` ends this call after that epoch
     (1-based) without changing the schedule, for time-sliced jobs that continue later with
-    ``resume=True``.
+    ``resume=True``. ``progress`` shows the bars; the lines printed (the model's size, one
+    per epoch) are printed either way, each after ``label:`` when it is given (``segment run``
+    names its trainings so).
     """
     config.validate()
     if stop_after is not None and (isinstance(stop_after, bool) or stop_after < 1):
@@ -214,7 +217,7 @@ def train(config: TrainConfig, progress: bool = True, stop_after: int | None = N
             # The other ranks read the epoch rank 0 has just checked (on_main waits for it).
             committed, previous = opened if ctx.is_main else (current(run_dir), {})
             return _train(config, run_dir, ctx, progress and ctx.is_main, stop_after,
-                          committed, previous)
+                          committed, previous, label)
     finally:
         ctx.close()
 
@@ -227,7 +230,7 @@ class RunState:
     config: TrainConfig
     run_dir: Path
     ctx: DistContext
-    progress: bool  # bars and per-epoch lines (rank 0 only)
+    progress: bool  # bars (rank 0 only)
     device: torch.device
     model: nn.Module  # wrapped in DistributedDataParallel under torchrun
     optimizer: torch.optim.Optimizer
@@ -243,12 +246,19 @@ class RunState:
     start_epoch: int = 0
     best: dict[str, float] = field(default_factory=lambda: {"val_loss": math.inf, "epoch": 0})
     rows: list[dict] = field(default_factory=list)  # metrics.csv rows so far (rank 0 only)
+    label: str | None = None  # what the printed lines start with (``segment run``'s trainings)
+
+    def say(self, line: str) -> None:
+        """Print a result line on rank 0 (with or without bars, above them)."""
+        if self.ctx.is_main:
+            tqdm.write(f"{self.label}: {line}" if self.label else line)
 
 
 def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
-           stop_after: int | None, committed: Committed | None, previous: dict) -> Path:
+           stop_after: int | None, committed: Committed | None, previous: dict,
+           label: str | None = None) -> Path:
     """Build, restore the committed epoch, record the start, train the epochs, finish."""
-    state = _build(config, run_dir, ctx, progress, previous)
+    state = _build(config, run_dir, ctx, progress, previous, label)
     _restore(state, committed)
     _start(state)
     last_epoch = config.epochs if stop_after is None else min(stop_after, config.epochs)
@@ -259,7 +269,7 @@ def _train(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
 
 
 def _build(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
-           previous: dict) -> RunState:
+           previous: dict, label: str | None = None) -> RunState:
     """The seeded model on this rank's device, the datasets, the class weights, the optimizer."""
     if config.batch_size % ctx.world_size:
         raise ValueError(
@@ -277,7 +287,7 @@ def _build(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
     train_set = UMDSegmentationDataset(config.data, "train", config)
     val_set = UMDSegmentationDataset(config.data, "val", config)
     weights, counts = _class_weights(train_set, config, ctx, progress)
-    info = _describe(model, train_set, val_set, weights, counts, ctx, device)
+    info = _describe(model, train_set, val_set, weights, counts, ctx, device, label)
     model = _distribute(model, device, ctx)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
@@ -287,7 +297,7 @@ def _build(config: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool,
         device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and config.amp
     )
     return RunState(config, run_dir, ctx, progress, device, model, optimizer, loss_fn,
-                    train_set, val_set, autocast, info, previous)
+                    train_set, val_set, autocast, info, previous, label=label)
 
 
 def _class_weights(train_set: UMDSegmentationDataset, config: TrainConfig, ctx: DistContext,
@@ -304,13 +314,16 @@ def _class_weights(train_set: UMDSegmentationDataset, config: TrainConfig, ctx: 
 
 def _describe(model: nn.Module, train_set: UMDSegmentationDataset,
               val_set: UMDSegmentationDataset, weights: torch.Tensor, counts: dict[str, Any],
-              ctx: DistContext, device: torch.device) -> dict[str, Any]:
-    """What ``run.json`` records of the model, the data and the processes (printed on rank 0)."""
+              ctx: DistContext, device: torch.device, label: str | None = None
+              ) -> dict[str, Any]:
+    """What ``run.json`` records of the model, the data and the processes (printed on rank 0,
+    after ``label:`` when given)."""
     n_trained = trained_parameter_count(model)
     n_frozen = sum(p.numel() for p in model.parameters() if not p.requires_grad)
     if ctx.is_main:
         print(
-            f"trained parameters: {n_trained:,} ({n_trained / 1e6:.2f}M); frozen: "
+            f"{label + ': ' if label else ''}trained parameters: {n_trained:,} "
+            f"({n_trained / 1e6:.2f}M); frozen: "
             f"{n_frozen:,}; train {len(train_set)} / val {len(val_set)} frames; "
             f"world size {ctx.world_size}; device {device}",
             flush=True,
@@ -386,11 +399,8 @@ def _one_epoch(state: RunState, epoch: int) -> None:
     state.ctx.on_main(partial(_save_epoch, state.model, state.optimizer, state.run_dir,
                               state.config, state.rows, epoch + 1, state.best, improved),
                       f"save epoch {epoch + 1}")
-    if state.progress:
-        tqdm.write(
-            f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}"
-            f"  mIoU {row['val_miou']:.3f}  normal {row['val_normal_deg']:.1f} deg"
-        )
+    state.say(f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}"
+              f"  mIoU {row['val_miou']:.3f}  normal {row['val_normal_deg']:.1f} deg")
 
 
 def _train_pass(state: RunState, epoch: int) -> dict[str, float]:

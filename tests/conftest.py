@@ -108,3 +108,64 @@ def forked():
         return process.exitcode
 
     return run
+
+
+@pytest.fixture()
+def photo_set(tmp_path):
+    """The photos a new user has on disk, in one folder: ``(folder, upright, bad)``.
+
+    ``upright`` maps each readable file's name to the 8-bit RGB pixels a model must see, computed
+    here without the reader under test: 16-bit grey scaled by 65535 -> 255, transparent pixels
+    on the stated gray (128), an EXIF Orientation=6 JPEG turned a quarter clockwise
+    (``np.rot90(k=-1)`` of its stored pixels); a portrait (not 4:3), a tiny and a large 4:3
+    photo as they are. ``bad`` maps each unreadable file (a truncated JPEG, a text file named
+    .png) to a word its error must contain.
+    """
+    import numpy as np
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    rng = np.random.default_rng(7)
+
+    def scene(width: int, height: int) -> np.ndarray:
+        y, x = np.mgrid[0:height, 0:width]
+        rgb = np.stack([x * 255 // max(width - 1, 1), y * 255 // max(height - 1, 1),
+                        (x + y) % 64 * 4], axis=-1).astype(np.uint8)
+        rgb[height // 4: 3 * height // 4, width // 3: 2 * width // 3] = (200, 40, 40)
+        return rgb
+
+    upright: dict = {}
+    grey = (np.linspace(0, 65535, 80 * 60).reshape(60, 80)).astype(np.uint16)
+    Image.fromarray(grey).save(folder / "grey16.png")
+    eight = np.floor(grey.astype(np.float64) * 255 / 65535 + 0.5).astype(np.uint8)
+    upright["grey16.png"] = np.repeat(eight[..., None], 3, axis=-1)
+
+    rgba = np.dstack([scene(80, 60), np.full((60, 80), 255, np.uint8)])
+    rgba[:, :40, 3] = 0
+    Image.fromarray(rgba, "RGBA").save(folder / "rgba.png")
+    expected = scene(80, 60).copy()
+    expected[:, :40] = 128
+    upright["rgba.png"] = expected
+
+    stored = scene(96, 72)
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.fromarray(stored).save(folder / "exif_rotated.jpg", quality=95, exif=exif)
+    as_stored = np.asarray(Image.open(folder / "exif_rotated.jpg").convert("RGB"))
+    upright["exif_rotated.jpg"] = np.rot90(as_stored, k=-1)
+
+    for name, (width, height) in {"portrait.png": (48, 96), "tiny.png": (8, 6),
+                                  "large.png": (2400, 1800)}.items():
+        pixels = scene(width, height)
+        pixels[::7, ::5] = rng.integers(0, 255, pixels[::7, ::5].shape, dtype=np.uint8)
+        Image.fromarray(pixels).save(folder / name)
+        upright[name] = pixels
+
+    Image.fromarray(scene(64, 48)).save(folder / "whole.jpg", quality=90)
+    data = (folder / "whole.jpg").read_bytes()
+    (folder / "truncated.jpg").write_bytes(data[: len(data) // 2])
+    (folder / "whole.jpg").unlink()
+    (folder / "not_an_image.png").write_text("these are notes, not pixels\n")
+    bad = {"truncated.jpg": "corrupt", "not_an_image.png": "corrupt"}
+    return folder, upright, bad

@@ -20,16 +20,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import check_numbers, option
-from affprobe.device import DTYPES, check_device, check_dtype
+from affprobe.config import check_numbers, device_option, dtype_option, option
+from affprobe.device import check_device, check_dtype
 from probing.families import VISION_KINDS, default_conditions, default_pool
-from probing.flags import (
-    DEVICE_METAVAR,
-    MODEL_METAVAR,
-    parse_conditions,
-    parse_device,
-    parse_image_transform,
-)
+from probing.flags import MODEL_METAVAR, parse_conditions, parse_image_transform
 from probing.models import REGISTRY
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition, condition_has_image
 from probing.transforms import CHOICES_TEXT, check_image_transform
@@ -66,14 +60,9 @@ class ExtractConfig:
         help=f"resize each image before the processor sees it: {CHOICES_TEXT} "
         "(probing.transforms); default: the model's own (psi0: psi0-he; qwen3-vl-2b: native)",
     )
-    dtype: str = option(
-        "auto", choices=DTYPES,
-        help="model dtype; auto: float32 on CPU, the checkpoint's own dtype on CUDA",
-    )
-    device: str = option(
-        "auto", parse=parse_device, metavar=DEVICE_METAVAR,
-        help="auto: CUDA when torch sees a GPU (cuda:LOCAL_RANK under torchrun), else CPU",
-    )
+    dtype: str = dtype_option("the model's dtype")
+    device: str = device_option("where the model runs (cuda means cuda:LOCAL_RANK under "
+                                "torchrun)")
     batch_size: int = option(8, metavar="N", help="inputs per forward pass")
     pool: str | None = option(
         None, choices=POOLS,

@@ -100,7 +100,9 @@ def extract_store(
         instructions: the instructions (default: the packaged 340-instruction prompt set).
         images: a ready ``{category: [paths]}`` mapping instead of ``config.images``.
         resolved: ``config.model`` already resolved (:func:`probing.models.resolve_model`).
-        progress: show a progress bar.
+        progress: show progress bars (also over building the tiny model or rendering the
+            synthetic image set, the first time either is needed; that they start is said
+            in one line on stderr either way).
 
     Returns:
         The store, opened for reading.
@@ -108,11 +110,13 @@ def extract_store(
     config.validate()
     out = Path(config.out).expanduser().resolve()
     if resolved is None:  # fail fast, before anything is written or rendered
-        resolved = resolve_model(config.model, config.checkpoint, config.allow_download)
+        resolved = resolve_model(config.model, config.checkpoint, config.allow_download,
+                                 progress=progress)
     check_checkpoint(resolved.path, config.allow_pickle, config.trust_remote_code)
     config = config.for_kind(checkpoint_kind(resolved.path, config.trust_remote_code))
     transform = resolve_image_transform(config.image_transform, resolved.spec)
-    picked = pick_image_set(config.images if images is None else images, config.per_category)
+    picked = pick_image_set(config.images if images is None else images, config.per_category,
+                            progress=progress)
     protocol = build_protocol(instructions, picked, config.conditions)
     check_images(protocol.image_paths)
     use_cuda = uses_cuda(config.device)
@@ -180,6 +184,7 @@ def _extract(
         allow_pickle=config.allow_pickle,
         local_rank=ctx.local_rank,
         trust_remote_code=config.trust_remote_code,
+        progress=progress and ctx.is_main,
     )
     engine = make_engine(loaded, config.pool, protocol.by_id, transform)
     try:

@@ -97,7 +97,7 @@ def test_act_answers_end_to_end_as_segment_predict(tmp_path, tiny_model_dir, act
     out = tmp_path / "act"
     argv = ["act", str(frame.rgb_path), "Slice the bread.", "--depth", str(frame.depth_path),
             "--vla", str(tiny_model_dir), "--router", str(tmp_path / "router"),
-            "--segmenter", str(seg_run), "--top-k", "3", "--tau", "0.0", "--out", str(out),
+            "--segmenter", str(seg_run), "--top-k", "3", "--tau", "1e-6", "--out", str(out),
             "--intrinsics", KINECT_80X64]
     assert main(argv) == 0
     assert "Slice the bread." in capsys.readouterr().out
@@ -113,9 +113,10 @@ def test_act_answers_end_to_end_as_segment_predict(tmp_path, tiny_model_dir, act
     models = answer["models"]
     assert models["vla"]["weights_fingerprint"] == router.weights_fingerprint
     assert models["segmenter"]["weights_sha256"] and models["router"]["layer"] == 3
-    # segment predict's packets of the same classes on the same image (tau 0: the window).
+    # segment predict's packets of the same classes on the same image (tau 1e-6: the window).
     reference = predict_file(seg_run, frame.rgb_path, depth=frame.depth_path,
-                             tasks=tuple(answer["top_k"]), tau=0.0)
+                             tasks=tuple(answer["top_k"]), tau=1e-6,
+                             intrinsics=default_intrinsics(64, 80))
     for mine, theirs in zip(answer["packets"], reference.packets, strict=True):
         assert mine["task"] == theirs.task and mine["pixel"] == list(theirs.pixel)
         np.testing.assert_allclose(mine["point"], theirs.point, rtol=1e-6)

@@ -195,10 +195,38 @@ def test_one_query_and_a_queries_file_never_share_a_folder(copy, tiny_model_dir,
     assert not (copy / "one" / "answers.jsonl").exists()
 
 
+@pytest.mark.slow
+def test_an_answered_query_is_replaced_only_with_overwrite(copy, tiny_model_dir, capsys):
+    """A second ``act IMAGE INSTRUCTION --out`` into its own finished folder is refused in one
+    line naming --overwrite, the first answer untouched; with --overwrite it is replaced.
+    ``--overwrite`` with a queries file (which resumes) is refused before anything runs."""
+    image = next((copy / "data").glob("*_rgb.*"))
+    one = copy / "one"
+    single = ["act", str(image), "Cut it.", "--vla", str(tiny_model_dir), "--router",
+              str(copy / "router"), "--segmenter", str(copy / "run"), "--out", str(one),
+              "--no-overlays"]
+    assert main(single) == 0
+    first = json.loads((one / "act.json").read_text())
+    (one / "act.json").write_text(json.dumps({**first, "marker": 1}))
+    capsys.readouterr()
+    assert main([*single[:2], "Slice the bread.", *single[3:]]) == 2
+    err = one_line_error(capsys)
+    assert f"output folder {one} already holds" in err and "--overwrite" in err, err
+    assert json.loads((one / "act.json").read_text())["marker"] == 1
+    assert main([*single[:2], "Slice the bread.", *single[3:], "--overwrite"]) == 0
+    again = json.loads((one / "act.json").read_text())
+    assert "marker" not in again and again["instruction"] == "Slice the bread."
+    before = (copy / "out" / "answers.jsonl").read_bytes()
+    capsys.readouterr()
+    assert main([*argv_of(copy, tiny_model_dir), "--overwrite"]) == 2
+    assert "--overwrite does not apply to --queries" in one_line_error(capsys)
+    assert (copy / "out" / "answers.jsonl").read_bytes() == before
+
+
 def _refit_router(copy, tiny_loaded, hand_router, biased_run):
     from probing.router import save_router
 
-    save_router(_random_router(tiny_loaded, hand_router, seed=1), copy / "router")
+    save_router(_random_router(tiny_loaded, hand_router, seed=1), copy / "router", overwrite=True)
 
 
 def _replace_decoder(copy, tiny_loaded, hand_router, biased_run):
@@ -284,7 +312,7 @@ def test_act_eval_checks_its_numbers_before_anything_else(tmp_path, capsys):
     argv = ["act-eval", "--vla", "tiny", "--router", str(tmp_path / "router"), "--segmenter",
             str(tmp_path / "run"), "--data", str(tmp_path / "data"), "--out",
             str(tmp_path / "eval")]
-    for flag, value, expected in (("--tau", "nan", "finite"), ("--tau", "1", "[0, 1)"),
+    for flag, value, expected in (("--tau", "nan", "finite"), ("--tau", "1", "(0, 1)"),
                                   ("--batch-size", "0", "[1, inf)"),
                                   ("--frames", "0", "whole number >= 1")):
         capsys.readouterr()
@@ -309,7 +337,7 @@ def test_act_and_segment_predict_agree_on_tau():
     for tau in (math.nan, math.inf, -math.inf, -1.0, -1e-9, 0.0, 1e-9, 0.5, 0.999, 1.0, 2.0):
         act_ok = accepts(ActConfig(models=ModelsConfig(tau=tau)))
         assert act_ok == accepts(PredictConfig(tau=tau)), tau
-        assert act_ok == (0.0 <= tau < 1.0), tau
+        assert act_ok == (0.0 < tau < 1.0), tau
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ from PIL import Image
 from act import Actor
 from act.cli import main
 from act.overlay import MIN_LONG_SIDE
-from affprobe.taxonomy import AFFORDANCE_IDS
+from affprobe.taxonomy import AFFORDANCE_IDS, AFFORDANCES
 from affprobe.umd import UMDDataset
 
 
@@ -179,3 +179,48 @@ def test_the_routed_class_without_a_packet_is_named_when_another_is_drawn(
     assert list(drawn.masks) == ["contain"]
     assert any(t.startswith("no packet for the routed class grasp: highest p(grasp) = 0.27 "
                             "< tau 0.3; drawn: contain") for t in drawn.texts), drawn.texts
+
+
+@pytest.mark.slow
+def test_the_photos_a_user_has_are_answered_with_the_right_pixels_and_failures_named(
+        tmp_path, photo_set, tiny_loaded, tiny_model_dir, hand_router, seg_run, capsys):
+    """16-bit grey, RGBA, an EXIF-turned JPEG, a portrait, a tiny and a large photo through
+    ``act --queries``: each answer's router probabilities (within 1e-6) and packets (mask
+    size, pixel) equal those of the pixels computed independently (``photo_set``'s
+    ``upright``); the truncated JPEG and the text file are listed in failures.csv by name and
+    cause, exit 1."""
+    from probing.router import save_router
+
+    folder, upright, bad = photo_set
+    coef = np.random.default_rng(3).normal(size=(len(AFFORDANCES), tiny_loaded.hidden_size))
+    router = hand_router(tiny_loaded, "grasp",
+                         weights={"coef": coef, "intercept": np.zeros(len(AFFORDANCES))})
+    save_router(router, tmp_path / "router")
+    names = sorted([*upright, *bad])
+    (folder / "queries.csv").write_text(
+        "image,instruction\n" + "".join(f"{name},Hand me that.\n" for name in names))
+    out = tmp_path / "out"
+    argv = ["act", "--queries", str(folder / "queries.csv"), "--vla", str(tiny_model_dir),
+            "--router", str(tmp_path / "router"), "--segmenter", str(seg_run), "--out",
+            str(out), "--no-progress", "--no-overlays"]
+    capsys.readouterr()
+    assert main(argv) == 1
+    records = {Path(r["image"]).name: r
+               for r in map(json.loads, (out / "answers.jsonl").read_text().splitlines())}
+    assert sorted(records) == sorted(upright)
+    with (out / "failures.csv").open(newline="") as fh:
+        failures = {Path(f["image"]).name: f["error"] for f in csv.DictReader(fh)}
+    assert sorted(failures) == sorted(bad)
+    for name, word in bad.items():
+        assert word in failures[name] and name in failures[name], failures[name]
+    actor = _actor(tiny_loaded, router, seg_run)
+    for name, pixels in upright.items():
+        expected = actor.act(pixels, "Hand me that.")
+        got = records[name]["probabilities"]
+        np.testing.assert_allclose([got[c] for c in expected.probabilities],
+                                   list(expected.probabilities.values()), atol=1e-6,
+                                   err_msg=name)
+        assert records[name]["routed"] == expected.routed, name
+        assert ([(p["found"], p["mask_pixels"], p["pixel"]) for p in records[name]["packets"]]
+                == [(p.found, p.mask_pixels, None if p.pixel is None else list(p.pixel))
+                    for p in expected.packets]), name

@@ -220,7 +220,7 @@ def test_cleanup_removes_only_affprobes_temporaries_and_follows_no_link(tmp_path
     (out / ".draft.tmp").write_text("a user's")
     (out / ".x.affprobe-1-abc.tmp").symlink_to(outside)  # a link named like ours: not ours
     (out / "linked").symlink_to(outside, target_is_directory=True)
-    with output_folder(out, PROBE_SWEEP):
+    with output_folder(out, PROBE_SWEEP, overwrite=True):
         pass
     assert _names(out) == [".affprobe.lock", ".draft.tmp", ".x.affprobe-1-abc.tmp", "linked",
                            "run.json"]
@@ -258,10 +258,21 @@ def test_a_command_that_fails_before_writing_leaves_no_folder_it_made(tmp_path) 
     with pytest.raises(RuntimeError), output_folder(tmp_path / "a" / "b" / "eval", SEGMENT_EVAL):
         raise RuntimeError("the model did not load")
     assert _names(tmp_path) == []  # the parents it made go too
-    # The probe and act kinds keep the folder, holding its lock (affprobe.kinds).
-    with pytest.raises(RuntimeError), output_folder(tmp_path / "sweep", PROBE_SWEEP):
+    # Every kind: a run.json alone (a run marked, then failed) is nothing written either.
+    with pytest.raises(RuntimeError), output_folder(tmp_path / "sweep", PROBE_SWEEP) as out:
+        mark_folder(out, PROBE_SWEEP, {"seeds": [41]})
         raise RuntimeError("the store did not verify")
-    assert _names(tmp_path / "sweep") == [LOCK_FILE]
+    assert _names(tmp_path) == []
+    # A folder the call did not create is left, and so is one holding anything else.
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(RuntimeError), output_folder(tmp_path / "mine", PROBE_SWEEP) as out:
+        mark_folder(out, PROBE_SWEEP, {"seeds": [41]})
+        raise RuntimeError("the store did not verify")
+    assert _names(tmp_path / "mine") == [LOCK_FILE, "run.json"]
+    with pytest.raises(RuntimeError), output_folder(tmp_path / "new", PROBE_SWEEP) as out:
+        (out / "results.csv").write_text("layer\n")
+        raise RuntimeError("a later step failed")
+    assert _names(tmp_path / "new") == [LOCK_FILE, "results.csv"]
 
 
 SYNTH = ["--instances-per-category", "1", "--frames-per-instance", "1", "--height", "24",

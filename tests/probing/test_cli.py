@@ -168,3 +168,69 @@ def test_the_notebook_api_is_one_light_import():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize("flags", [
+    ["--model", "no-such-model"],
+    ["--model", "tiny", "--images", "no-such-folder"],  # fails inside, after the folder opened
+])
+def test_a_failed_probe_run_leaves_no_folder(tmp_path, tiny_env, capsys, flags):
+    out = tmp_path / "runs" / "paper"
+    assert main(["run", *flags, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("probe run: error: "), err
+    assert "no-such" in err[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_building_the_tiny_model_says_so_once_naming_the_folder(tmp_path, monkeypatch, capsys):
+    """What the first `probe extract --model tiny` on a fresh cache prints before the build."""
+    from probing.models import resolve_model
+
+    monkeypatch.setenv("AFFPROBE_CACHE", str(tmp_path / "cache"))
+    folder = tmp_path / "cache" / "models" / "tiny"
+    assert resolve_model("tiny", progress=True).path == folder
+    err = capsys.readouterr().err
+    first = err.strip().splitlines()[0]
+    assert first == f"building the tiny model 'tiny' in {folder} (once: later runs reuse it)"
+    assert "build tiny model" in err and "files" in err  # the bar over its steps
+    assert resolve_model("tiny", progress=True).path == folder
+    assert capsys.readouterr().err == ""  # built: found, nothing said
+
+
+def test_every_probe_command_has_a_description_and_progress_where_it_runs_long():
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    for name, command in sub.choices.items():
+        assert command.description and len(command.description) > 40, name
+    for name in ("extract", "sweep", "run", "demo"):
+        assert "--no-progress" in command_flags(name), name
+    for name in ("sweep", "report", "router"):
+        assert "--overwrite" in command_flags(name), name
+    extract = " ".join(sub.choices["extract"].description.split())
+    assert "generic path" in extract and not extract.startswith("Run a Qwen3-VL")
+
+
+@pytest.mark.slow
+def test_probe_run_runs_again_on_its_own_folder(tmp_path, tiny_env, capsys):
+    """`probe run` (and `probe demo`, the same pipeline) owns its sweep and report: run again,
+    it keeps its complete store and writes the same sweep and report again."""
+    from affprobe.synth import render_dataset
+
+    images = render_dataset(tmp_path / "umd", 1, 1, height=60, width=80, progress=False)
+    out = tmp_path / "run"
+    argv = ["run", "--model", "tiny", "--images", str(images), "--per-category", "1",
+            "--out", str(out), "--probes", "linear", "--layers", "last", "--seeds", "41",
+            "--bootstrap", "0", "--permutations", "0", "--no-progress"]
+    assert main(argv) == 0
+    states = out / "stores" / "tiny" / "full.safetensors"
+    stamp = states.stat().st_mtime_ns
+    tables = {name: (out / "sweep" / name).read_bytes() for name in ("results.csv", "delta.csv")}
+    report = (out / "REPORT.md").read_text()
+    capsys.readouterr()
+    assert main(argv) == 0, capsys.readouterr().err
+    assert states.stat().st_mtime_ns == stamp  # the store is kept, not extracted again
+    assert {name: (out / "sweep" / name).read_bytes() for name in tables} == tables
+    assert (out / "REPORT.md").read_text() == report

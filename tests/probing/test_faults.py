@@ -379,7 +379,7 @@ def test_a_damaged_store_is_refused_by_name_before_any_probe(swept, tmp_path):
         assert line.startswith(f"{copy / file}") and "\n" not in line
         assert ("truncated" if name == "truncated" else "SHA-256 differs") in line
         assert "probe extract" in line
-        assert [p.name for p in (tmp_path / f"sweep-{name}").iterdir()] == [LOCK_FILE]
+        assert not (tmp_path / f"sweep-{name}").exists()  # the folder it created is removed
     # A store from another tool (no digests in its manifest: neither the files' nor its own)
     # still gets the structural check.
     foreign = tmp_path / "foreign"

@@ -103,7 +103,7 @@ def test_a_tampered_or_incomplete_manifest_is_refused_before_any_probe(
     err = one_error(capsys, "sweep")
     assert str(copy) in err
     assert re.search(message, err), err
-    assert [p.name for p in out.iterdir()] == [LOCK_FILE]
+    assert not out.exists()  # the folder it created is removed again
     assert sorted(p.name for p in copy.iterdir()) == before  # nothing swept away
 
 
@@ -234,7 +234,7 @@ def test_a_sweep_redone_with_a_changed_store_holds_the_new_stores_results_alone(
     assert old == first.digest
     changed = planted.store(tmp_path / "store", full={2: planted.IDENTITY})  # re-extracted
     assert changed.digest != old
-    assert main(argv) == 0
+    assert main([*argv, "--overwrite"]) == 0
     fresh = tmp_path / "fresh"
     assert main(["sweep", "--store", str(changed.path), "--out", str(fresh), *SWEEP]) == 0
     capsys.readouterr()
@@ -329,7 +329,8 @@ def test_a_router_redo_on_a_damaged_store_leaves_the_router_folder_as_it_was(
         return {p.name: p.read_bytes() for p in folder.iterdir() if p.name != LOCK_FILE}
 
     before = records()
-    argv = ["router", "--store", str(damaged), "--out", str(folder), "--layer", "2"]
+    argv = ["router", "--store", str(damaged), "--out", str(folder), "--layer", "2",
+            "--overwrite"]
     assert main(argv) == 2
     err = one_error(capsys, "router")
     assert f"{damaged}/full.safetensors: its SHA-256 differs" in err
@@ -344,12 +345,14 @@ def test_a_router_redo_on_a_damaged_store_leaves_the_router_folder_as_it_was(
     (["--linear-c", "nan"], "--linear-c: expected a finite number, got nan"),
     (["--linear-c", "inf"], "--linear-c: expected a finite number, got inf"),
     (["--probes", "mlp", "--mlp-lr", "nan"], "--mlp-lr: expected a finite number, got nan"),
-    (["--mlp-lr", "50"], r"--mlp-lr: expected a number in \(0, 10\], got 50.0"),
-    (["--mlp-alpha", "-1"], r"--mlp-alpha: expected a number in \[0, inf\), got -1.0"),
+    (["--probes", "mlp", "--mlp-lr", "50"], r"--mlp-lr: expected a number in \(0, 10\], got 50.0"),
+    (["--probes", "mlp", "--mlp-alpha", "-1"],
+     r"--mlp-alpha: expected a number in \[0, inf\), got -1.0"),
     (["--linear-tol", "0"], r"--linear-tol: expected a number in \(0, inf\), got 0.0"),
     (["--seeds", "41,-1"], r"--seeds: expected a number in \[0, inf\), got -1"),
     (["--permutations", "-5"], r"--permutations: expected a number in \[0, inf\), got -5"),
-    (["--mlp-patience", "0"], r"--mlp-patience: expected a number in \[1, inf\), got 0"),
+    (["--probes", "mlp", "--mlp-patience", "0"],
+     r"--mlp-patience: expected a number in \[1, inf\), got 0"),
 ])
 def test_a_bad_number_for_a_sweep_is_one_line_naming_the_flag(store, tmp_path, capsys, flags,
                                                               message):
@@ -364,7 +367,8 @@ def test_a_bad_number_for_a_sweep_is_one_line_naming_the_flag(store, tmp_path, c
     (["--linear-c", "nan"], "--linear-c: expected a finite number, got nan"),
     (["--probe", "mlp", "--mlp-lr", "nan"], "--mlp-lr: expected a finite number, got nan"),
     (["--seed", "-1"], r"--seed: expected a number in \[0, inf\), got -1"),
-    (["--validation-seeds", "1,-2"], r"--validation-seeds: expected a number in \[0, inf\)"),
+    (["--layer", "best", "--validation-seeds", "1,-2"],
+     r"--validation-seeds: expected a number in \[0, inf\)"),
 ])
 def test_a_bad_number_for_a_router_is_one_line_naming_the_flag(store, tmp_path, capsys, flags,
                                                                message):

@@ -2,6 +2,7 @@
 MLP; the CLI layer."""
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -268,7 +269,8 @@ def test_cli_sweep_and_report(sweeps, tmp_path, capsys):
     assert lines[0] == "# MLP first" and lines[2].endswith("(accuracy_by_layer.png)")
     assert "(mlp)" in lines[2]
     capsys.readouterr()
-    assert main(["sweep", "--store", store, "--out", str(out), "--layers", "7"]) == 2
+    assert main(["sweep", "--store", store, "--out", str(out), "--layers", "7",
+                 "--overwrite"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "layer 7 is out of range" in err[0]
     np.testing.assert_array_equal(pd.read_csv(out / "results.csv"), results)  # untouched
@@ -330,3 +332,151 @@ def test_table6_states_the_image_only_ceiling_of_the_split(sweeps):
                               "split (seeds 41, 42)")
     assert ceiling in (root / "out" / "REPORT.md").read_text()
     assert r"at most 50.0\%" in (root / "out" / "tables" / "table6.tex").read_text()
+
+
+def _refused(capsys, folder) -> str:
+    """The one line a command printed refusing its own finished ``folder``."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert f"{folder} already holds the outputs of" in err[0] and "--overwrite" in err[0], err
+    return err[0]
+
+
+def test_a_finished_sweep_or_report_is_replaced_only_with_overwrite(sweeps, tmp_path, capsys):
+    """Run again into its finished folder, `probe sweep` (or `probe report`) refuses in one line
+    naming --overwrite and leaves the folder as it was; with --overwrite it writes it again, the
+    same bytes for the same settings."""
+    root, _, _ = sweeps
+    out, report_out = tmp_path / "sweep", tmp_path / "report"
+    argv = ["sweep", "--store", str(root / "store_a"), "--out", str(out), "--layers", "1:2",
+            "--seeds", "41", "--bootstrap", "0", "--permutations", "0", "--no-progress"]
+    assert main(argv) == 0
+    first = {p.name: p.read_bytes() for p in out.iterdir() if p.suffix in (".csv", ".json")}
+    capsys.readouterr()
+    assert main([*argv[:-1], "--layers", "3"]) == 2  # other settings: refused all the same
+    assert "sweep" in _refused(capsys, out)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name in first} == first
+    assert main([*argv, "--overwrite"]) == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name in first} == first
+
+    report_argv = ["report", "--results", str(out), "--out", str(report_out)]
+    assert main(report_argv) == 0
+    written = (report_out / "REPORT.md").read_text()
+    capsys.readouterr()
+    assert main([*report_argv, "--title", "Another"]) == 2
+    _refused(capsys, report_out)
+    assert (report_out / "REPORT.md").read_text() == written
+    assert main([*report_argv, "--title", "Another", "--overwrite"]) == 0
+    assert (report_out / "REPORT.md").read_text().splitlines()[0] == "# Another"
+
+
+# --- probe report --causal --------------------------------------------------------------------
+
+#: A sentence of the section "Decodable versus used", its numbers as printed.
+SENTENCE = re.compile(
+    r"^- (?P<model>\S+), layers? (?P<where>[\d, -]+): .*\(probe accuracy (?P<accuracy>[^,]+), "
+    r"chance (?P<chance>[^)]+)\), and erasing it \(LEACE\) changes the next-token distribution "
+    r"(?P<effect>more|no more) than .* \(KL (?P<kl>[^;]+); control mean (?P<control>[^,]+), "
+    r"95% upper bound (?P<high>[^)]+)\): .*\.$")
+
+
+def _span(text: str) -> tuple[float, float]:
+    """A printed value (``0.5``) or range (``0.4 to 0.5``) as ``(low, high)``."""
+    low, _, high = text.partition(" to ")
+    return float(low), float(high or low)
+
+
+def _layers(where: str, intervened: list[int]) -> list[int]:
+    if "-" in where:
+        first, last = (int(x) for x in where.split("-"))
+        return [layer for layer in intervened if first <= layer <= last]
+    return [int(x) for x in where.split(",")]
+
+
+@pytest.fixture(scope="module")
+def causal_folder(tmp_path_factory, tiny_store):
+    """A `probe causal` folder of the tiny model's store, and a sweep of that store."""
+    from probing.causal import CausalConfig, run_causal
+
+    root = tmp_path_factory.mktemp("report-causal")
+    config = CausalConfig(store=str(tiny_store.path), layers="1,3", seeds=(41,), controls=3,
+                          methods=("leace",), device="cpu", dtype="float32", threads=1)
+    run_causal(config, root / "causal", progress=False)
+    sweep([tiny_store], root / "sweep", SweepConfig(seeds=(41,), bootstrap=0, permutations=0),
+          progress=False)
+    return root
+
+
+def test_report_causal_shows_the_section_whose_sentences_are_causal_csv(causal_folder,
+                                                                      tmp_path, capsys):
+    """`probe report --causal`: REPORT.md gets the section "Decodable versus used" before the
+    setup, each printed number (mean over seeds at the sentence's layers) is causal.csv's to the
+    printed precision (.3f: 5e-4; .3g: 0.5% relative), every intervened layer has one sentence,
+    "more" exactly where the KL is above the control's 97.5th percentile; the figure is drawn
+    into the report folder; run.json records the causal run's config."""
+    out = tmp_path / "report"
+    argv = ["report", "--results", str(causal_folder / "sweep"), "--causal",
+            str(causal_folder / "causal"), "--out", str(out)]
+    assert main(argv) == 0
+    text = (out / "REPORT.md").read_text()
+    assert text.index("## Decodable versus used (probe causal)") < text.index("## Setup")
+    assert "![decodable vs used](causal.png)" in text
+    with Image.open(out / "causal.png") as image:
+        assert image.format == "PNG" and min(image.size) > 200
+    table = pd.read_csv(causal_folder / "causal" / "causal.csv")
+
+    def mean(method, readout, column="value"):
+        rows = table[(table["method"] == method) & (table["readout"] == readout)]
+        return rows.groupby("layer")[column].mean()
+
+    expected = {"accuracy": mean("probe", "accuracy"), "chance": mean("probe", "chance_majority"),
+                "kl": mean("leace", "kl"), "control": mean("leace", "kl", "control_mean"),
+                "high": mean("leace", "kl", "control_high")}
+    intervened = sorted(set(table.loc[table["method"] == "leace", "layer"]))
+    assert intervened == [1, 3]
+    seen = []
+    sentences = [SENTENCE.match(line) for line in text.splitlines() if line.startswith("- tiny")]
+    assert sentences and all(sentences), text
+    for match in sentences:
+        layers = _layers(match["where"], intervened)
+        seen += layers
+        for name, values in expected.items():
+            low, high = _span(match[name])
+            picked = values.loc[layers]
+            if name in ("accuracy", "chance"):
+                assert low == pytest.approx(picked.min(), abs=5e-4), name
+                assert high == pytest.approx(picked.max(), abs=5e-4), name
+            else:
+                assert low == pytest.approx(picked.min(), rel=5e-3), name
+                assert high == pytest.approx(picked.max(), rel=5e-3), name
+        used = {bool(expected["kl"][m] > expected["high"][m]) for m in layers}
+        assert used == {match["effect"] == "more"}
+    assert sorted(seen) == intervened
+    record = json.loads((out / "run.json").read_text())
+    causal_run = json.loads((causal_folder / "causal" / "run.json").read_text())
+    assert [c["config"] for c in record["causal"]] == [causal_run["config"]]
+    assert record["causal"][0]["config"]["layers"] == "1,3"
+    assert record["causal"][0]["tables"] == causal_run["tables"]
+
+
+def test_report_causal_refuses_a_folder_that_is_not_a_finished_probe_causal_run(
+        causal_folder, tmp_path, capsys):
+    """A sweep folder, a missing folder, and a causal folder whose causal.csv was altered: one
+    line each naming the folder, and no report folder left."""
+    import shutil
+
+    sweep_folder = str(causal_folder / "sweep")
+    altered = tmp_path / "altered"
+    shutil.copytree(causal_folder / "causal", altered)
+    with open(altered / "causal.csv", "a") as fh:
+        fh.write("tiny,full,1,41,leace,kl,4,9,9,9,9\n")
+    for folder, words in ((sweep_folder, "made by `probe sweep`: not a `probe causal`"),
+                          (str(tmp_path / "none"), "is not a folder"),
+                          (str(altered), "differs from the size and SHA-256")):
+        capsys.readouterr()
+        out = tmp_path / "refused"
+        assert main(["report", "--results", sweep_folder, "--causal", folder,
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and folder in err[0] and words in err[0], err
+        assert not out.exists()

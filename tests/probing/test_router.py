@@ -313,3 +313,59 @@ def test_the_early_exit_on_the_generic_path(family, pool, family_model, family_s
                             batch_size=4)
         expected = np.stack([r[layer].numpy() for r in reference])
         assert relative_error(ours, expected) <= TOLERANCE, (family, layer)
+
+
+def test_a_finished_router_is_replaced_only_with_overwrite(tmp_path, planted_a, capsys):
+    out = tmp_path / "router"
+    argv = ["router", "--store", str(planted_a.path), "--layer", "2", "--out", str(out)]
+    assert main(argv) == 0
+    weights = (out / "weights.safetensors").read_bytes()
+    capsys.readouterr()
+    assert main([*argv, "--linear-c", "0.01"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{out} already holds the outputs of a `probe router` run" in err[0]
+    assert "--overwrite" in err[0]
+    assert (out / "weights.safetensors").read_bytes() == weights
+    assert main([*argv, "--linear-c", "0.01", "--overwrite"]) == 0
+    assert load_router(out).settings["C"] == 0.01
+    assert (out / "weights.safetensors").read_bytes() != weights
+    assert main([*argv, "--overwrite"]) == 0  # the first settings again: the first bytes
+    assert (out / "weights.safetensors").read_bytes() == weights
+
+
+@pytest.mark.parametrize(("flags", "named", "why"), [
+    (["--probe", "mlp", "--linear-c", "2"], "--linear-c", "--probe mlp"),
+    (["--probe", "mlp", "--linear-c", "1.0"], "--linear-c", "--probe mlp"),  # the default value
+    (["--mlp-hidden", "8"], "--mlp-hidden", "--probe linear"),
+    (["--no-linear-bf16-warmup", "--probe", "mlp"], "--linear-bf16-warmup", "--probe mlp"),
+    (["--layer", "2", "--validation-seeds", "4,5"], "--validation-seeds", "--layer is 2"),
+])
+def test_a_flag_the_router_does_not_use_is_refused_by_name(tmp_path, planted_a, capsys, flags,
+                                                           named, why):
+    out = tmp_path / "router"
+    argv = ["router", "--store", str(planted_a.path), "--out", str(out), "--layer", "best"]
+    assert main([*argv, *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("probe router: error: "), err
+    assert named in err[0] and why in err[0], err
+    assert not out.exists()
+
+
+def test_a_bad_router_layer_is_one_line(tmp_path, planted_a, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["router", "--store", str(planted_a.path), "--out", str(tmp_path / "r"),
+              "--layer", "-1"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad router layer '-1'" in err[0], err
+    assert err[0].endswith("(see probe router --help)") and not (tmp_path / "r").exists()
+
+
+def test_a_missing_store_says_which_command_makes_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a fresh clone: nothing under reports/demo
+    for store, maker in (("reports/demo/stores/tiny", "`probe demo` makes it"),
+                         ("runs/psi0", "make one with `probe extract --out runs/psi0`")):
+        assert main(["router", "--store", store, "--layer", "best", "--out", "r"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"no activation store at {store}; {maker}" in err[0], err
+    assert not (tmp_path / "r").exists()

@@ -391,3 +391,27 @@ def test_the_sweep_records_the_image_only_ceiling_of_its_split(swept):
     result, _ = swept
     record = result.runs[0]["image_only_ceiling"]
     assert record["by_seed"] == {"41": 0.5, "42": 0.5} and "most frequent" in record["rule"]
+
+
+@pytest.mark.parametrize(("flags", "named", "fix"), [
+    (["--mlp-hidden", "8"], "--mlp-hidden", "add mlp to --probes"),
+    (["--mlp-layers", "last"], "--mlp-layers", "add mlp to --probes"),
+    (["--probes", "mlp", "--linear-c", "1.0"], "--linear-c", "add linear to --probes"),
+])
+def test_a_flag_of_a_probe_the_sweep_does_not_fit_is_refused_by_name(store_a, tmp_path, capsys,
+                                                                     flags, named, fix):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--store", str(store_a.path), "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"probe sweep: error: {named} is a setting of "), err
+    assert fix in err[0] and not out.exists()
+
+
+def test_the_sweep_and_the_router_fit_where_auto_says_by_default(capsys):
+    for command in ("sweep", "router"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        shown = " ".join(capsys.readouterr().out.split())
+        assert "--device auto|cpu|cuda[:N]" in shown
+        assert "else CPU (default: auto)" in shown, command
+    assert SweepConfig().device == "auto"

@@ -15,7 +15,7 @@ from affprobe.config import config_fields, config_from_arguments
 from affprobe.io import to_jsonable
 from affprobe.runfolder import mark_folder
 from affprobe.synth import SynthConfig
-from affprobe.umd import UMDDataset
+from affprobe.umd import SUFFIXES, UMDDataset
 from segmentation.cli import COMMAND_MODULES, main
 from segmentation.cli_train import train_config
 from segmentation.config import (
@@ -142,7 +142,8 @@ def test_a_run_recorded_without_the_newer_settings_loads_as_it_was_trained(make_
         (TrainConfig(), r"data \(--data, a UMD-layout folder\) and out \(--out"),
         (TrainConfig(data="/nonexistent", out="r"), "data folder /nonexistent does not exist"),
         (TrainConfig(intrinsics=(1.0, 2.0, 3.0)), "four numbers fx,fy,cx,cy"),
-        (EvalConfig(tau=1.0), r"tau must be in \[0, 1\)"),
+        (EvalConfig(tau=1.0), r"tau.* in \(0, 1\), got 1.0"),
+        (EvalConfig(tau=0.0), r"tau.* in \(0, 1\), got 0.0"),
         (EvalConfig(split="validation"), "unknown split 'validation'"),
         (EvalConfig(device="gpu"), "unknown device 'gpu'"),
         (PredictConfig(tasks=("slice",)), "unknown affordance 'slice'"),
@@ -212,3 +213,17 @@ def test_the_package_exports_its_verbs():
     assert set(segmentation.__all__) <= set(dir(segmentation))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         segmentation.nope  # noqa: B018
+
+
+def test_the_help_says_what_the_commands_write_and_take(commands):
+    synth = " ".join(commands["synth"].description.split())
+    for suffix in SUFFIXES.values():  # the files a frame has, as the reader names them
+        assert suffix in synth, suffix
+    assert "_normals.npy" not in synth
+    train = " ".join(commands["train"].format_help().split())
+    assert "--epochs N epochs of the schedule (default: the run's value with --resume, else 25;" \
+        in train
+    assert "(default: --progress)" in train
+    predict = " ".join(commands["predict"].format_help().split())
+    assert "--isolation {none,gdino-name,gdino-generic}" in predict and "oracle" not in predict
+    assert "--device auto|cpu|cuda[:N]" in predict and "(default: auto)" in predict

@@ -53,9 +53,9 @@ def test_checkpoint_eval_exports_pairable_pngs_that_rescore_identically(
     api = evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / "api", EvalConfig(),
                               progress=False)
     assert api.summary["jaccard"] == pytest.approx(summary["jaccard"], nan_ok=True)
-    # Evaluated again into the same folder: the earlier outputs are removed first.
+    # Evaluated again into the same folder (--overwrite): the earlier outputs are removed first.
     code, _, _ = segment(["eval", "--checkpoint", str(narrow_run), "--data", str(eval_scenes),
-                          "--out", str(out), "--limit", "1", "--no-progress"])
+                          "--out", str(out), "--limit", "1", "--no-progress", "--overwrite"])
     assert code == 0 and len(list((out / "pred").iterdir())) == 1
     assert json.loads((out / "summary.json").read_text())["images"] == 1
     assert json.loads((out / "run.json").read_text())["kind"] == "segment eval"

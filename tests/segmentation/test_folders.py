@@ -9,9 +9,14 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
+from affprobe.errors import FolderOwnershipError
 from affprobe.runfolder import LOCK_FILE, folder_kind
+from segmentation.plan import ProtocolConfig
+from segmentation.protocol import check_report_folder
+from segmentation.report import write_report
 
 
 def _listing(folder: Path) -> list[str]:
@@ -85,9 +90,9 @@ def test_a_folder_of_a_command_killed_while_marking_it_counts_as_empty(segment, 
     assert segment([*argv, str(killed), "--no-progress"])[0] == 0
     assert _listing(killed) == [LOCK_FILE, "per_class.csv", "per_class.md", "per_image.csv",
                                 "run.json", "summary.json"]
-    # a later kill mid-write: removed on redo
+    # a later kill mid-write: removed on redo (which replaces a finished evaluation)
     (killed / ".summary.json.affprobe-4242-x8.tmp").write_text("{")
-    assert segment([*argv, str(killed), "--no-progress"])[0] == 0
+    assert segment([*argv, str(killed), "--no-progress", "--overwrite"])[0] == 0
     assert ".summary.json.affprobe-4242-x8.tmp" not in _listing(killed)
     mixed = tmp_path / "mixed"
     mixed.mkdir()
@@ -95,6 +100,28 @@ def test_a_folder_of_a_command_killed_while_marking_it_counts_as_empty(segment, 
     (mixed / "notes.txt").write_text("mine")
     _one_line_error(segment([*argv, str(mixed)]), "not made by affprobe")
     assert _listing(mixed) == [".run.json.affprobe-4242-k2j4.tmp", "notes.txt"]
+
+
+def test_a_finished_evaluation_is_replaced_only_with_overwrite(segment, write_pairs, tmp_path):
+    names = ["knife_02_00000001.png"]
+    write_pairs(tmp_path / "gt", names, [np.full((8, 8), 2, np.uint8)])
+    write_pairs(tmp_path / "good", names, [np.full((8, 8), 2, np.uint8)])
+    write_pairs(tmp_path / "bad", names, [np.zeros((8, 8), np.uint8)])
+    out = tmp_path / "scored"
+
+    def score(pred: str, *extra: str) -> tuple[int, str, str]:
+        return segment(["eval", "--pred", str(tmp_path / pred), "--gt", str(tmp_path / "gt"),
+                        "--out", str(out), "--no-progress", *extra])
+
+    def jaccard() -> float:
+        return json.loads((out / "summary.json").read_text())["jaccard"]
+
+    assert score("good")[0] == 0 and jaccard() == 100.0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_FILE}
+    _one_line_error(score("bad"), f"output folder {out} already holds the outputs of a "
+                    "`segment eval` run", "--overwrite")
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_FILE} == before
+    assert score("bad", "--overwrite")[0] == 0 and jaccard() == 0.0
 
 
 def test_training_refuses_a_folder_that_holds_a_run(seg_run, synth_root, segment):
@@ -177,3 +204,37 @@ def test_predict_names_a_corrupt_image(narrow_run, segment, tmp_path):
     _one_line_error(segment(["predict", str(broken), "--checkpoint", str(narrow_run), "--out",
                              str(tmp_path / "out")]), f"corrupt image {broken}")
     assert not (tmp_path / "out").exists()
+
+
+def test_normals_into_a_finished_folder_need_overwrite_which_removes_the_earlier_ones(
+        segment, tmp_path):
+    out = tmp_path / "normals"
+    depths = []
+    for name, mm in (("a_depth.png", 800), ("b_depth.png", 900)):
+        depths.append(tmp_path / name)
+        Image.fromarray(np.full((24, 32), mm, np.uint16)).save(depths[-1])
+    assert segment(["normals", str(depths[0]), "--out", str(out)])[0] == 0
+    _one_line_error(segment(["normals", str(depths[1]), "--out", str(out)]), "--overwrite")
+    assert segment(["normals", str(depths[1]), "--out", str(out), "--overwrite"])[0] == 0
+    assert sorted(p.name for p in out.glob("*_normals.*")) == ["b_normals.npy", "b_normals.png"]
+
+
+def test_segment_run_rewrites_only_its_own_report_folder(segment, write_pairs, tmp_path):
+    names = ["knife_02_00000001.png"]
+    write_pairs(tmp_path / "gt", names, [np.full((8, 8), 2, np.uint8)])
+    run, moved = tmp_path / "run", tmp_path / "moved"
+    for folder in (run / "eval" / "seed42", moved / "eval" / "seed42", tmp_path / "elsewhere"):
+        assert segment(["eval", "--pred", str(tmp_path / "gt"), "--gt", str(tmp_path / "gt"),
+                        "--out", str(folder), "--no-progress"])[0] == 0
+    own, before, other = tmp_path / "own", tmp_path / "before-a-move", tmp_path / "other"
+    write_report({"ours": [run / "eval" / "seed42"]}, own)
+    write_report({"ours": [moved / "eval" / "seed42"]}, before)
+    write_report({"theirs": [tmp_path / "elsewhere"]}, other)
+    # a report of the protocol's evaluations (an earlier run, the run folder moved, `segment
+    # demo` again on another machine) is its own
+    for report in (own, before):
+        check_report_folder(ProtocolConfig(data="d", out=str(run), report_dir=str(report)))
+    check_report_folder(ProtocolConfig(data="d", out=str(run)))  # OUT/report
+    with pytest.raises(FolderOwnershipError, match="holds a `segment report` of evaluations "
+                       "outside"):
+        check_report_folder(ProtocolConfig(data="d", out=str(run), report_dir=str(other)))

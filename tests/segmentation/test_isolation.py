@@ -238,7 +238,7 @@ def test_segment_eval_isolates_each_full_frame_before_the_crop(
 ):
     out = tmp_path / "eval-oracle"
     code, _, err = segment(["eval", "--checkpoint", str(narrow_run), "--data", str(eval_scenes),
-                            "--isolation", "oracle", "--segmenter", str(tiny_sam), "--tau", "0",
+                            "--isolation", "oracle", "--segmenter", str(tiny_sam), "--tau", "1e-6",
                             "--out", str(out), "--no-progress"])
     assert code == 0, err
     model, config = load_run(narrow_run)
@@ -328,9 +328,9 @@ def test_fallback_frames_are_scored_raw_or_skipped_and_counted_in_tab5(
     kept, dropped = (names[0], names[1]) if best[0] > best[1] else (names[1], names[0])
     isolator = IsolationConfig(segmenter=str(tiny_sam), detector=str(tiny_gdino),
                                box_threshold=min(best))  # kept boxes score strictly above it
-    plain = evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / "plain", tau=0.0,
+    plain = evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / "plain", tau=1e-6,
                                 progress=False)
-    results = {rule: evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / rule, tau=0.0,
+    results = {rule: evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / rule, tau=1e-6,
                                          isolation="gdino-name", isolator=isolator,
                                          isolation_fallback=rule, progress=False)
                for rule in ("raw", "skip")}
@@ -355,7 +355,7 @@ def test_fallback_frames_are_scored_raw_or_skipped_and_counted_in_tab5(
     # nothing (NaN scores, not an error).
     blind = IsolationConfig(segmenter=str(blind_sam))
     empty = {rule: evaluate_checkpoint(narrow_run, eval_scenes, tmp_path / f"blind-{rule}",
-                                       tau=0.0, isolation="oracle", isolator=blind,
+                                       tau=1e-6, isolation="oracle", isolator=blind,
                                        isolation_fallback=rule, progress=False)
              for rule in ("raw", "skip")}
     assert empty["raw"].summary["jaccard"] == plain.summary["jaccard"]

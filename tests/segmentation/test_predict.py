@@ -17,6 +17,7 @@ from segmentation.collapse import collapse
 from segmentation.data import UMDSegmentationDataset
 from segmentation.evaluate import read_label_png
 from segmentation.isolation import GENERIC_PROMPT, Detector, Segmenter, choose_box, composite
+from segmentation.overlay import overlay_scale
 from segmentation.predict import predict_file, predict_maps
 
 
@@ -48,7 +49,9 @@ def test_predict_maps_back_to_the_frame_and_packs_on_the_mask(
                                str(depth_png), "--intrinsics", ",".join(map(str, k)), "--task",
                                "contain,wrap-grasp", "--tau", str(tau), "--out", str(tmp_path)])
     assert code == 0
-    printed = json.loads(stdout)
+    stem = frame.stem
+    printed = json.loads((tmp_path / f"{stem}_packets.json").read_text())
+    assert stdout.splitlines()[-1] == f"predicted 1 of 1 images: {tmp_path}"
     assert [p["task"] for p in printed["packets"]] == ["contain", "wrap-grasp"]
     result = predict_file(narrow_run, frame, depth=depth_png, intrinsics=k,
                           tasks=("contain", "wrap-grasp"), tau=tau)
@@ -65,14 +68,10 @@ def test_predict_maps_back_to_the_frame_and_packs_on_the_mask(
             ray = np.array([(u - k[2]) / k[0], (v - k[3]) / k[1], 1.0])
             np.testing.assert_allclose(packet.point, depth[v, u] * ray, atol=1e-6)
         assert np.linalg.norm(packet.normal) == pytest.approx(1.0, abs=1e-6)
-    stem = frame.stem
     overlay = Image.open(tmp_path / f"{stem}_overlay.png")
-    assert overlay.size == (80, 64) and overlay.mode == "RGB"
+    assert overlay.size == (480, 384) and overlay.mode == "RGB"  # 80 x 64, upscaled 6 times
     labels = read_label_png(tmp_path / f"{stem}_labels.png")
     np.testing.assert_array_equal(labels, collapse(probs))
-    assert json.loads((tmp_path / f"{stem}_packets.json").read_text())["packets"] == json.loads(
-        json.dumps(printed["packets"])
-    )
     assert json.loads((tmp_path / "run.json").read_text())["config"]["tau"] == tau
 
 
@@ -142,9 +141,12 @@ def test_segment_predict_on_a_folder_of_images_of_any_size(narrow_run, odd_image
                                  "--task", "grasp,contain", "--tau", "0.005", "--sheet-rows",
                                  "2", "--out", str(out)])
     assert code == 0, err
-    printed = json.loads(stdout)["images"]
     names = ["grey.png", "tall.png", "wide.jpg"]  # sorted; notes.txt is not an image
+    printed = [json.loads((out / f"{Path(name).stem}_packets.json").read_text())
+               for name in names]
     assert [Path(p["image"]).name for p in printed] == names
+    assert [line.split(": ")[0] for line in stdout.splitlines()[:3]] == [
+        str(odd_images / name) for name in names]
     model, config = load_run(narrow_run)
     for shown, name in zip(printed, names, strict=True):
         rgb = read_rgb(odd_images / name)
@@ -155,7 +157,8 @@ def test_segment_predict_on_a_folder_of_images_of_any_size(narrow_run, odd_image
         maps = predict_maps(model, rgb, config.crop, config.size, fit="square")
         stem = Path(name).stem
         np.testing.assert_array_equal(read_label_png(out / f"{stem}_labels.png"), maps.labels)
-        assert Image.open(out / f"{stem}_overlay.png").size == (width, height)
+        k = overlay_scale(height, width)  # 1, or a whole factor for a small image
+        assert Image.open(out / f"{stem}_overlay.png").size == (width * k, height * k)
         assert [p["task"] for p in shown["packets"]] == ["grasp", "contain"]
         for packet in shown["packets"]:
             u, v = packet["pixel"]
@@ -163,15 +166,15 @@ def test_segment_predict_on_a_folder_of_images_of_any_size(narrow_run, odd_image
             assert x0 <= u < x0 + side and y0 <= v < y0 + side
             assert packet["point"] is None and "the 3-D point needs depth" in packet["message"]
             assert np.linalg.norm(packet["normal"]) == pytest.approx(1.0, abs=1e-6)
-        assert json.loads((out / f"{stem}_packets.json").read_text()) == shown
-    assert sorted(p.name for p in out.glob("contact_sheet_*.png")) == [
-        "contact_sheet_01.png", "contact_sheet_02.png"]
+    sheets = sorted(out.glob("contact_sheet_*.png"))
+    assert [p.name for p in sheets] == ["contact_sheet_01.png", "contact_sheet_02.png"]
+    assert f"contact sheets: {sheets[0]}, {sheets[1]}" in stdout.splitlines()
     assert json.loads((out / "run.json").read_text())["images"] == [
         str(odd_images / name) for name in names]
-    # Predicted again into the folder, for one image: the earlier outputs are gone.
+    # Predicted again into the folder (--overwrite), for one image: the earlier outputs are gone.
     code, stdout, _ = segment(["predict", str(odd_images / "wide.jpg"), "--checkpoint",
-                               str(narrow_run), "--out", str(out)])
-    assert code == 0 and Path(json.loads(stdout)["image"]).name == "wide.jpg"
+                               str(narrow_run), "--out", str(out), "--overwrite"])
+    assert code == 0 and stdout.startswith(f"{odd_images / 'wide.jpg'}: ")
     assert sorted(p.name for p in out.glob("*.png")) == [
         "contact_sheet_01.png", "wide_labels.png", "wide_overlay.png"]
 
@@ -189,7 +192,7 @@ def test_segment_predict_isolates_the_object_before_the_network(
     model, config = load_run(narrow_run)
     detector = Detector(str(tiny_gdino), box_threshold=0.0)
     segmenter = Segmenter(str(tiny_sam))
-    for shown in json.loads(stdout)["images"]:
+    for shown in (json.loads(p.read_text()) for p in sorted(out.glob("*_packets.json"))):
         path = Path(shown["image"])
         rgb = read_rgb(path)
         found = detector(rgb, GENERIC_PROMPT)
@@ -220,10 +223,12 @@ def test_isolation_fallback_skip_predicts_only_the_images_that_were_isolated(
         code, stdout, err = segment(
             ["predict", *map(str, images), "--checkpoint", str(narrow_run), "--isolation",
              "gdino-generic", "--segmenter", str(tiny_sam), "--detector", str(tiny_gdino),
-             "--box-threshold", repr(min(best)), "--isolation-fallback", rule, "--tau", "0",
+             "--box-threshold", repr(min(best)), "--isolation-fallback", rule, "--tau", "1e-6",
              "--out", str(tmp_path / rule)])
         assert code == 0, err
-        shown[rule] = {Path(r["image"]).name: r for r in json.loads(stdout)["images"]}
+        written = [json.loads(p.read_text()) for p in (tmp_path / rule).glob("*_packets.json")]
+        shown[rule] = {Path(r["image"]).name: r for r in written}
+        assert ("1 skipped (isolation fell back)" in stdout) == (rule == "skip"), stdout
     raw, skip = shown["raw"], shown["skip"]
     assert raw[dropped.name]["isolation"]["fallback"] == "no-box"
     assert raw[dropped.name]["skipped"] is None and raw[dropped.name]["packets"]
@@ -249,7 +254,6 @@ def test_predict_refuses_what_it_cannot_do_in_one_line(narrow_run, odd_images, s
                                                        tmp_path):
     base = ["predict", str(odd_images / "wide.jpg"), "--checkpoint", str(narrow_run)]
     cases = {
-        "takes its box from the ground truth": ["--isolation", "oracle"],
         "give it with --object-name": ["--isolation", "gdino-name"],
         "a depth map goes with a single image; 3 images": [
             "--depth", str(tmp_path / "d.npy")],

@@ -11,11 +11,13 @@ ViT-S counterpart, tiny-small) under a narrow decoder at 28 px, 2 epochs for the
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import shutil
 import signal
 import statistics
+from contextlib import redirect_stdout
 from pathlib import Path
 
 import pytest
@@ -94,16 +96,26 @@ def assert_same(got: dict[str, object], expected: dict[str, object]) -> None:
 
 @pytest.fixture(scope="module")
 def reference(scenes: Path, seg_cache: Path, tmp_path_factory) -> Path:
-    """The uninterrupted protocol."""
+    """The uninterrupted protocol (what it printed: ``stdout.txt`` beside its folder)."""
     out = tmp_path_factory.mktemp("reference") / "run"
-    with pytest.MonkeyPatch.context() as mp, torch_threads(1):
+    printed = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, torch_threads(1), redirect_stdout(printed):
         mp.setenv("AFFPROBE_CACHE", str(seg_cache))
         assert main(_argv(scenes, out)) == 0
+    (out.parent / "stdout.txt").write_text(printed.getvalue())
     return out
 
 
 def test_one_command_trains_evaluates_and_reports_the_paper_protocol(reference):
     out = reference
+    # --no-progress hides the bars, not the results: each training's lines carry its name
+    printed = (out.parent / "stdout.txt").read_text().splitlines()
+    titles = ["seed 41", "seed 42", "seed 43", "no-normals ablation (seed 42)",
+              "ViT-S ablation (seed 42)", "DeepLabV3 control (seed 42)"]
+    assert [line.split(": trained parameters")[0] for line in printed
+            if ": trained parameters" in line] == titles
+    for title, epochs in zip(titles, (2, 2, 2, 2, 2, 1), strict=True):
+        assert sum(line.startswith(f"{title}: epoch ") for line in printed) == epochs, title
     assert sorted(p.name for p in (out / "train").iterdir()) == sorted(TRAININGS)
     assert sorted(p.name for p in (out / "eval").iterdir()) == sorted(TRAININGS)
     assert sorted(p.name for p in (out / "report").iterdir() if not p.name.startswith(".")) \

@@ -70,12 +70,16 @@ def test_report_tables_show_mean_and_std_over_seeds(segment, write_pairs, tmp_pa
     assert "Tab. 1" not in report  # folder evaluations name no training run
     assert Image.open(tmp_path / "rep" / "fig3_per_class.png").size[0] > 100
     assert not (tmp_path / "rep" / "fig4_examples.png").exists()  # folder evals have no examples
-    # A report written again into its folder leaves no file of an earlier one (with Tab. 5).
+    # A report written again into its folder (--overwrite; refused without) leaves no file of
+    # an earlier one (with Tab. 5).
     stale = [tmp_path / "rep" / name for name in ("tab5_isolation.md", "fig4_examples.png")]
     for path in stale:
         path.write_text("an earlier report's")
-    assert segment(["report", "--run", f"ours={tmp_path / 'ev0'},{tmp_path / 'ev1'}",
-                    "--out", str(tmp_path / "rep")])[0] == 0
+    again = ["report", "--run", f"ours={tmp_path / 'ev0'},{tmp_path / 'ev1'}", "--out",
+             str(tmp_path / "rep")]
+    code, _, err = segment(again)
+    assert code == 2 and "--overwrite" in err and all(path.exists() for path in stale)
+    assert segment([*again, "--overwrite"])[0] == 0
     assert not any(path.exists() for path in stale)
     code, _, err = segment(["report", "--run", "ours", "--out", str(tmp_path / "r2")])
     assert code == 2 and "LABEL=DIR" in err
@@ -171,7 +175,7 @@ def test_segment_report_takes_the_backbone_ablation_and_the_normals_audit(
     small = make_run(tmp_path / "small", eval_scenes, backbone="tiny-small")
     folders = {}
     for role, run in (("vit-b", narrow_run), ("vit-s", small)):
-        folders[role] = evaluate_checkpoint(run, eval_scenes, tmp_path / role, tau=0.0,
+        folders[role] = evaluate_checkpoint(run, eval_scenes, tmp_path / role, tau=1e-6,
                                             progress=False).out_dir
     code, _, err = segment(["normals-audit", "--data", str(eval_scenes), "--split", "all",
                             "--out", str(tmp_path / "audit.json"), "--no-progress"])
@@ -207,3 +211,43 @@ def test_segment_report_takes_the_backbone_ablation_and_the_normals_audit(
                             str(tmp_path / "bad"), "--backbone-ablation",
                             f"vit-l={folders['vit-b']}"])
     assert code == 2 and "unknown backbone ablation role vit-l" in err
+
+
+def _check_class_names(fig, ax) -> float:
+    """Fig. 3's class names in ``ax`` do not collide and its legend is below them; returns
+    their rotation."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    labels = ax.get_xticklabels()
+    boxes = [label.get_window_extent(renderer) for label in labels]
+    rotation = labels[0].get_rotation()
+    for a, b in zip(boxes, boxes[1:], strict=False):
+        if rotation == 0:
+            assert a.x1 < b.x0
+        else:  # slanted names: the gap across their baselines exceeds a line's height
+            spacing = (b.x1 - a.x1) * np.sin(np.radians(rotation))
+            assert spacing > labels[0].get_fontsize() * fig.dpi / 72
+    legend = ax.get_legend().get_window_extent(renderer)
+    assert legend.y1 < min(box.y0 for box in boxes)
+    return rotation
+
+
+def test_figures_drawn_together_stay_legible(write_pairs, tmp_path):
+    """The docs' overview: Fig. 2's panels over Fig. 3 in a third of the width. Class names
+    never collide (slanted when crowded), the legend sits below them, no title overlaps a
+    label; Fig. 3 on its own keeps its names level."""
+    _seed_evals(write_pairs, tmp_path)
+    metrics = tmp_path / "run" / "metrics.csv"
+    metrics.parent.mkdir()
+    metrics.write_text("epoch,val_loss,val_miou,val_normal_deg\n1,0.9,0.1,40\n2,0.7,0.2,35\n")
+    groups = load_groups({"ours": [tmp_path / "ev0", tmp_path / "ev1"]})
+    fig, axes = new_figure(3, 2, width=13 / 3, height=3.5)
+    plot_curves([metrics], axes=axes[:3])
+    plot_per_class(groups, ax=axes[3])
+    assert _check_class_names(fig, axes[3]) > 0  # crowded: slanted
+    renderer = fig.canvas.get_renderer()
+    title = axes[3].title.get_window_extent(renderer)
+    for above in axes[:3]:
+        assert not title.overlaps(above.xaxis.get_tightbbox(renderer))
+    fig = plot_per_class(groups)
+    assert _check_class_names(fig, fig.axes[0]) == 0  # Fig. 3 of the report: level names

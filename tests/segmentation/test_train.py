@@ -141,6 +141,8 @@ def test_torchrun_ddp_two_cpu_processes(training_scenes, seg_cache, tmp_path):
                                 text=True, timeout=240)
         assert result.returncode == 0, result.stderr[-3000:]
         assert result.stdout.count("trained parameters:") == 1  # only rank 0 reports, writes
+        # one epoch per call, its line printed once (rank 0) although the bars are hidden
+        assert sum(line.startswith("epoch ") for line in result.stdout.splitlines()) == 1
     info = json.loads((out / "run.json").read_text())
     assert info["world_size"] == 2
     assert info["max_param_divergence"] == 0.0  # DDP kept both replicas identical
@@ -150,3 +152,23 @@ def test_torchrun_ddp_two_cpu_processes(training_scenes, seg_cache, tmp_path):
     assert all(r["train_samples"] == 8 and r["val_samples"] == 8 for r in rows)
     assert sorted(p.name for p in out.iterdir()) == RUN_FILES
     assert [p.name for p in (out / "epochs").iterdir()] == ["epoch-0002"]
+
+
+def test_no_progress_hides_the_bars_not_the_per_epoch_lines(scenes, narrow, segment,
+                                                           tmp_path):
+    argv = ["train", "--data", str(scenes), "--out", str(tmp_path / "run"), "--crop", "56",
+            "--size", "28", "--epochs", "2", "--batch-size", "2", "--num-workers", "0",
+            "--normals-source", "file", "--normals-cache", "none", "--no-curves", "--device",
+            "cpu", "--no-progress"]
+    for key, value in narrow.items():
+        argv += [f"--{key.replace('_', '-')}",
+                 ",".join(map(str, value)) if isinstance(value, tuple) else str(value)]
+    code, stdout, err = segment(argv)
+    assert code == 0, err
+    lines = stdout.splitlines()
+    assert [line.split(":")[0] for line in lines if line.startswith("epoch ")] == [
+        "epoch 1", "epoch 2"]
+    rows = metrics(tmp_path / "run")
+    assert f"val {rows[1]['val_loss']:.4f}" in next(line for line in lines
+                                                    if line.startswith("epoch 2:"))
+    assert "epoch 1/2" not in err  # no bar
