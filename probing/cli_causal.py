@@ -1,6 +1,6 @@
 """``probe causal``: is the decodable affordance used? (a thin layer over ``probing.causal``).
 
-Its flags are generated from :class:`probing.causal.config.CausalConfig`.
+Its flags are generated from :class:`probing.causality.config.CausalConfig`.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 
 from affprobe.config import add_config_arguments, config_from_arguments
-from probing.causal.config import CausalConfig
+from probing.causality.config import CausalConfig
 from probing.cli_common import add_progress_flag
 
 
@@ -36,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace, config: CausalConfig) -> int:
-    from probing.causal.run import causal  # lazy: keeps `probe --help` fast (torch, transformers)
+    from probing.causality.run import causal  # lazy: `probe --help` loads no torch
 
     result = causal(config, args.out, progress=not args.no_progress)
     print(f"wrote {result.folder / 'causal.csv'} ({len(result.table)} rows), "

@@ -47,8 +47,8 @@ from pathlib import Path
 from affprobe.distributed import is_main_process
 from affprobe.kinds import PROBE_RUN  # also the kind of a `probe demo` folder
 from affprobe.runfolder import mark_folder, output_folder
-from probing.causal.config import CausalConfig
-from probing.causal.run import causal as run_causal
+from probing.causality.config import CausalConfig
+from probing.causality.run import causal as run_causal
 from probing.config import ExtractConfig, ReportConfig, RunConfig, SweepConfig, parse_layers
 from probing.extract import extract_store
 from probing.layer_sweep import sweep

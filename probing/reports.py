@@ -28,7 +28,7 @@ refused unless ``ReportConfig.allow_mixed``; then every table and figure carries
 The sweeps' CSVs are verified as they are read (:func:`~probing.results.load_sweep`) and checked
 to hold every row the sweeps ran (:func:`~probing.results.check_complete`) before the report
 folder is opened (:func:`affprobe.runfolder.output_folder`). Each ``probe causal`` folder given
-(``causal``) adds the section "Decodable versus used" (:func:`probing.causal.report_section`:
+(``causal``) adds the section "Decodable versus used" (:func:`probing.causality.report_section`:
 its figure, one plain sentence per model and layer range, its table) before the setup; a folder
 that is not a finished ``probe causal`` run is refused first, in one line.
 
@@ -57,8 +57,8 @@ from affprobe.io import write_text
 from affprobe.kinds import PROBE_REPORT
 from affprobe.runfolder import mark_folder, output_folder, remove_temporaries
 from affprobe.tables import Table, frame_table
-from probing.causal.outputs import FIGURE_FILE as CAUSAL_FIGURE
-from probing.causal.outputs import finished_record, plot_causal, report_section
+from probing.causality.outputs import FIGURE_FILE as CAUSAL_FIGURE
+from probing.causality.outputs import finished_record, plot_causal, report_section
 from probing.comparability import check_extraction, differences, mixed_note, recorded_extraction
 from probing.config import ReportConfig
 from probing.plots import plot_accuracy_by_layer, plot_delta_by_layer
@@ -438,7 +438,7 @@ def report(
 def causal_records(folders: Sequence[str | os.PathLike[str]]
                    ) -> list[tuple[Path, dict[str, Any]]]:
     """Each ``probe causal`` folder with its ``run.json``, checked to be a finished run whose
-    ``causal.csv`` is the one it recorded (:func:`probing.causal.outputs.finished_record`)."""
+    ``causal.csv`` is the one it recorded (:func:`probing.causality.outputs.finished_record`)."""
     if isinstance(folders, (str, os.PathLike)):
         folders = [folders]
     return [(Path(folder), finished_record(folder)) for folder in folders]

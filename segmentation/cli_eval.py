@@ -159,8 +159,12 @@ def run_predict(args: argparse.Namespace) -> int:
     for warning in run.warnings:
         print(f"segment predict: warning: {warning}", file=sys.stderr)
     for result in run:
+        found = [p.task for p in result.packets if p.found]
         if result.skipped:
             text = result.skipped
+        elif "packets" in result.files:  # the details are in the file: name it, briefly
+            text = (f"{len(found)} packets ({', '.join(found)})" if found
+                    else "no class above tau")
         else:
             text = "; ".join(packet_text(p, result.note(p)) for p in result.packets) or \
                 "no class above tau"

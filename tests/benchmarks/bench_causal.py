@@ -31,7 +31,7 @@ from pathlib import Path
 
 
 def causal_inputs(plan) -> int:
-    """Model inputs a ``probe causal`` run of ``plan`` (:func:`probing.causal.plan_run`) runs."""
+    """Model inputs a ``probe causal`` run of ``plan`` (:func:`probing.causality.plan_run`) runs."""
     import numpy as np
 
     config = plan.config
@@ -67,7 +67,7 @@ def main() -> None:
     import torch
     from record import record
 
-    from probing.causal import CausalConfig, plan_run, run_causal
+    from probing.causality import CausalConfig, causal, plan_run
     from probing.config import ExtractConfig
     from probing.extract import extract_store
     from prompts import load_instructions
@@ -94,7 +94,7 @@ def main() -> None:
     print(f"{args.model}: {samples} samples (full), batch size {args.batch_size}, "
           f"{args.threads} CPU thread(s); extract {wall_extract:.1f} s", flush=True)
     start = time.perf_counter()
-    result = run_causal(config, work / "causal", progress=False)
+    result = causal(config, work / "causal", progress=False)
     wall_causal = time.perf_counter() - start
     ratio = wall_causal / wall_extract
     print(f"causal {wall_causal:.1f} s ({inputs} model inputs): {ratio:.1f}x the extraction; "

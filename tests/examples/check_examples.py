@@ -1,16 +1,19 @@
 """Run the command and Python examples of README.md (or other pages) as a reader would.
 
 Run it in a clone after ``make demo``: every fenced ``bash`` and ``python`` block runs in order
-from the clone's root, with ``.venv/bin`` first on ``PATH``; the quick start and the install
-blocks (``make ...``, ``python3 -m venv``) are left out, since they made the clone's state.
-Stops at the first example that fails and exits 1, naming its page and line.
+from the clone's root, with ``.venv/bin`` first on ``PATH``; a page's ``python`` blocks share
+one interpreter, as in a notebook (a later block may use an earlier one's names). The quick
+start and the install blocks (those starting ``make`` or ``python3 -m venv``) are left out, since they made
+the clone's state; ``text`` blocks (synopses, the paper's runs) are not examples. Stops at the
+first example that fails and exits 1, naming its page and line.
 
-    .venv/bin/python tests/examples/check_examples.py README.md
+    .venv/bin/python tests/examples/check_examples.py README.md docs/act.md
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import subprocess
@@ -19,7 +22,7 @@ import time
 from pathlib import Path
 
 FENCE = re.compile(r"^```(bash|python)\n(.*?)^```", re.M | re.S)
-SETUP = ("make demo", "python3 -m venv")
+SETUP = ("make ", "python3 -m venv")
 
 
 def examples(page: Path) -> list[tuple[int, str, str]]:
@@ -28,7 +31,7 @@ def examples(page: Path) -> list[tuple[int, str, str]]:
     found = []
     for match in FENCE.finditer(text):
         code = match.group(2)
-        if not any(word in code for word in SETUP):
+        if not code.lstrip().startswith(SETUP):
             found.append((text.count("\n", 0, match.start()) + 1, match.group(1), code))
     return found
 
@@ -42,18 +45,49 @@ def main(argv: list[str] | None = None) -> int:
            "HF_HUB_OFFLINE": "1"}
     python = str(root / ".venv" / "bin" / "python")
     for page in args.pages:
-        for line, language, code in examples(page):
-            command = ["bash", "-euo", "pipefail", "-c", code] if language == "bash" else [
-                python, "-c", code]
-            start = time.monotonic()
-            done = subprocess.run(command, cwd=root, env=env)
-            took = time.monotonic() - start
-            if done.returncode != 0:
-                print(f"{page}:{line}: the {language} example failed (exit {done.returncode})",
-                      file=sys.stderr)
-                return 1
-            print(f"{page}:{line}: {language} example ran ({took:.0f} s)")
+        session = None
+        try:
+            for line, language, code in examples(page):
+                start = time.monotonic()
+                if language == "bash":
+                    ok = subprocess.run(["bash", "-euo", "pipefail", "-c", code], cwd=root,
+                                        env=env).returncode == 0
+                else:
+                    session = session or subprocess.Popen(
+                        [python, "-u", "-c", DRIVER], cwd=root, env=env, text=True,
+                        stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                    session.stdin.write(json.dumps([f"{page}:{line}", code]) + "\n")
+                    session.stdin.flush()
+                    ok = session.stdout.readline().strip() == "ok"
+                if not ok:
+                    print(f"{page}:{line}: the {language} example failed", file=sys.stderr)
+                    return 1
+                print(f"{page}:{line}: {language} example ran ({time.monotonic() - start:.0f} s)")
+        finally:
+            if session is not None:
+                session.stdin.close()
+                session.wait()
     return 0
+
+
+#: One page's Python session: runs each block it is sent in one namespace, answers ok or failed.
+DRIVER = """
+import json, sys, traceback
+names = {"__name__": "__main__"}
+for message in sys.stdin:
+    where, code = json.loads(message)
+    real = sys.stdout
+    sys.stdout = sys.stderr  # the block's prints go to stderr; stdout carries the answers
+    try:
+        exec(compile(code, where, "exec"), names)
+        answer = "ok"
+    except Exception:
+        traceback.print_exc()
+        answer = "failed"
+    finally:
+        sys.stdout = real
+    print(answer, flush=True)
+"""
 
 
 if __name__ == "__main__":

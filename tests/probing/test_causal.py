@@ -29,13 +29,13 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from probing.causal.config import CausalConfig
-from probing.causal.erasure import eraser_rank, fit_eraser, random_erasers
-from probing.causal.forward import Runner
-from probing.causal.intervene import Erase, Patch, edited
-from probing.causal.outputs import COLUMNS, read_table
-from probing.causal.readouts import interval, log_probs, next_token_shift
-from probing.causal.run import causal
+from probing.causality.config import CausalConfig
+from probing.causality.erasure import eraser_rank, fit_eraser, random_erasers
+from probing.causality.forward import Runner
+from probing.causality.intervene import Erase, Patch, edited
+from probing.causality.outputs import COLUMNS, read_table
+from probing.causality.readouts import interval, log_probs, next_token_shift
+from probing.causality.run import causal
 from probing.cli import main
 from probing.extract.early_exit import DecoderStack
 from probing.layer_sweep import make_splits
@@ -319,7 +319,7 @@ def test_a_text_encoder_is_refused_with_the_reason(family_model):
 
 
 def test_fast_action_tokens_are_read_by_name(tiny_model_dir):
-    from probing.causal.tokens import FAST_BINS, fast_token_names, vocab_ids
+    from probing.causality.tokens import FAST_BINS, fast_token_names, vocab_ids
     from probing.models import load_model
 
     loaded = load_model(tiny_model_dir, dtype="float32", device="cpu")

@@ -396,12 +396,12 @@ def _layers(where: str, intervened: list[int]) -> list[int]:
 @pytest.fixture(scope="module")
 def causal_folder(tmp_path_factory, tiny_store):
     """A `probe causal` folder of the tiny model's store, and a sweep of that store."""
-    from probing.causal import CausalConfig, run_causal
+    from probing.causality import CausalConfig, causal
 
     root = tmp_path_factory.mktemp("report-causal")
     config = CausalConfig(store=str(tiny_store.path), layers="1,3", seeds=(41,), controls=3,
                           methods=("leace",), device="cpu", dtype="float32", threads=1)
-    run_causal(config, root / "causal", progress=False)
+    causal(config, root / "causal", progress=False)
     sweep([tiny_store], root / "sweep", SweepConfig(seeds=(41,), bootstrap=0, permutations=0),
           progress=False)
     return root

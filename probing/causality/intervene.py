@@ -39,7 +39,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from probing.causal.erasure import erase
+from probing.causality.erasure import erase
 from probing.extract.early_exit import DecoderStack
 
 Tensor = torch.Tensor

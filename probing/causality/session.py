@@ -4,8 +4,8 @@
 on them at every layer and seed (no model needed); :func:`open_session` loads the model (the
 store's own, checked by its config hash and weights fingerprint), the router if one is given
 (checked against the model, the pooling and the image transform), the vocabulary read
-(:mod:`probing.causal.tokens`), and runs the model unedited over every input
-(:class:`~probing.causal.forward.Runner`), keeping its next-token log-probabilities: every
+(:mod:`probing.causality.tokens`), and runs the model unedited over every input
+(:class:`~probing.causality.forward.Runner`), keeping its next-token log-probabilities: every
 intervention is read against them.
 """
 
@@ -21,10 +21,10 @@ import torch
 
 from affprobe.device import resolve_device
 from affprobe.runfolder import read_run_record
-from probing.causal.config import CausalConfig
-from probing.causal.forward import Runner, RunOutput
-from probing.causal.plan import Plan
-from probing.causal.tokens import vocab_ids
+from probing.causality.config import CausalConfig
+from probing.causality.forward import Runner, RunOutput
+from probing.causality.plan import Plan
+from probing.causality.tokens import vocab_ids
 from probing.extract.inputs import check_images
 from probing.models import LoadedModel, load_model, resolve_model
 from probing.probes.linear import LinearStack, fit_linear_stack

@@ -4,7 +4,7 @@
 layers, the model's fingerprints recorded) and fixes what the run computes: the labels and the
 sweep's phrase splits (:func:`probing.layer_sweep.make_splits`), each row's model input (rows
 sharing an input, as ``instruction_only`` rows of one instruction do, run once), the interchange
-pairs per seed (:mod:`probing.causal.patching`), and the chunks: ``("probe", -1, -1)``, then
+pairs per seed (:mod:`probing.causality.patching`), and the chunks: ``("probe", -1, -1)``, then
 ``(method, layer, seed)`` for every layer, seed and method.
 
 Example:
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from probing.causal.config import CausalConfig
-from probing.causal.patching import interchange_pairs
+from probing.causality.config import CausalConfig
+from probing.causality.patching import interchange_pairs
 from probing.config import parse_layers
 from probing.layer_sweep import make_splits
 from probing.samples import InputKey

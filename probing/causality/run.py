@@ -4,9 +4,9 @@
 from, and for every chosen layer ``l`` and seed (the sweep's phrase splits):
 
 1. **LEACE** (``leace``): fits the eraser of the affordance on the seed's training rows of the
-   store at ``l`` (:mod:`probing.causal.erasure`) and applies it inside the forward pass at
-   ``hidden_states[l]`` (:mod:`probing.causal.intervene`), then lets the model run on
-   (:mod:`probing.causal.forward`); the same for ``controls`` random subspaces of the same rank.
+   store at ``l`` (:mod:`probing.causality.erasure`) and applies it inside the forward pass at
+   ``hidden_states[l]`` (:mod:`probing.causality.intervene`), then lets the model run on
+   (:mod:`probing.causality.forward`); the same for ``controls`` random subspaces of the same rank.
    Readouts on the test rows: the next-token distribution at the last prompt position against
    the unedited run's (``kl``, ``tv``, ``top1_change``), the accuracy at every later layer of the
    sweep's linear probe fitted on the store's unerased training rows (``probe_accuracy``) and of
@@ -14,7 +14,7 @@ from, and for every chosen layer ``l`` and seed (the sweep's phrase splits):
    rate at which its routed affordance changes (``router_change``); and on the training rows
    at ``l`` the cross-covariance left (``train_cross_cov``: 0 for LEACE), and the ``rank``.
 2. **Interchange intervention** (``patch``): each test row (base) with a test row of the same
-   image and another affordance (source, :mod:`probing.causal.patching`): the source's state at
+   image and another affordance (source, :mod:`probing.causality.patching`): the source's state at
    ``l`` (last prompt token) is put into the base run. Readouts: ``interchange_accuracy`` at
    every later layer (the probe predicts the source's label), ``kl_to_source``,
    ``kl_to_base``, ``moved_to_source`` (the patched distribution is nearer the source's), and
@@ -22,11 +22,11 @@ from, and for every chosen layer ``l`` and seed (the sweep's phrase splits):
 
 Plus the store's own linear probe at every layer (``probe`` rows: ``accuracy`` and
 ``chance_majority``), the "decodable" half of the figure. The outputs
-(:mod:`probing.causal.outputs`): ``causal.csv``, ``causal.png``, ``REPORT.md``, ``run.json``,
+(:mod:`probing.causality.outputs`): ``causal.csv``, ``causal.png``, ``REPORT.md``, ``run.json``,
 and with ``save_states`` one store per erased run under ``states/``. Each (method, layer, seed)
 is written to ``chunks/`` when it is done, atomically, so a killed run resumes where it stopped.
-The steps live in :mod:`probing.causal.plan` (what to compute), :mod:`probing.causal.session`
-(the model and its unedited run) and :mod:`probing.causal.effects` (one chunk).
+The steps live in :mod:`probing.causality.plan` (what to compute), :mod:`probing.causality.session`
+(the model and its unedited run) and :mod:`probing.causality.effects` (one chunk).
 
 Example:
     >>> config = CausalConfig(store=str(tiny_store.path), layers="2", seeds=(41,),
@@ -50,9 +50,9 @@ from affprobe.device import default_threads, resolve_device, torch_threads
 from affprobe.io import read_json, run_info, to_jsonable, write_json, write_text
 from affprobe.kinds import PROBE_CAUSAL
 from affprobe.runfolder import mark_folder, output_folder, read_run_record, remove_within
-from probing.causal.config import CausalConfig
-from probing.causal.effects import STATES, leace_rows, patch_rows, probe_rows
-from probing.causal.outputs import (
+from probing.causality.config import CausalConfig
+from probing.causality.effects import STATES, leace_rows, patch_rows, probe_rows
+from probing.causality.outputs import (
     FIGURE_FILE,
     REPORT_FILE,
     TABLE_FILE,
@@ -62,8 +62,8 @@ from probing.causal.outputs import (
     report_section,
     table_text,
 )
-from probing.causal.plan import Plan, plan_run
-from probing.causal.session import open_session, store_probes
+from probing.causality.plan import Plan, plan_run
+from probing.causality.session import open_session, store_probes
 from probing.models import LoadedModel
 from probing.store import file_record
 
@@ -226,9 +226,3 @@ def causal(config: CausalConfig, out: str | os.PathLike[str], *,
         if todo:
             _compute(plan, folder, todo, progress)
         return _finish(plan, folder)
-
-
-#: :func:`causal` under the name the package exports (``probing.causal`` is the package itself,
-#: callable: ``probing.causal(config, out)``).
-run_causal = causal
-

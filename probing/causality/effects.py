@@ -1,10 +1,10 @@
 """The chunks of a ``probe causal`` run: LEACE, patching and the probe at one layer and seed.
 
-Each function returns the rows of ``causal.csv`` for one chunk (:data:`probing.causal.outputs.
+Each function returns the rows of ``causal.csv`` for one chunk (:data:`probing.causality.outputs.
 COLUMNS`): :func:`leace_rows` (the eraser and its random-subspace controls, each erased run
 read the same way, :func:`erased_readouts`), :func:`patch_rows` (the interchange intervention)
 and :func:`probe_rows` (the store's own probe, the decodability baseline). What each readout
-means is in :mod:`probing.causal.run`.
+means is in :mod:`probing.causality.run`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from affprobe.device import resolve_device
-from probing.causal.erasure import (
+from probing.causality.erasure import (
     control_seed,
     erase,
     eraser_rank,
@@ -24,10 +24,10 @@ from probing.causal.erasure import (
     random_erasers,
     to_device,
 )
-from probing.causal.intervene import Erase, Patch
-from probing.causal.plan import Plan
-from probing.causal.readouts import accuracy, cross_covariance_ratio, interval, next_token_shift
-from probing.causal.session import Session, predict
+from probing.causality.intervene import Erase, Patch
+from probing.causality.plan import Plan
+from probing.causality.readouts import accuracy, cross_covariance_ratio, interval, next_token_shift
+from probing.causality.session import Session, predict
 from probing.probes.linear import LinearStack, fit_linear_stack
 from probing.stats import majority_chance
 from probing.store import save_store

@@ -2,7 +2,7 @@
 
 :class:`Runner` runs a loaded model (:func:`probing.models.load_model`) over model inputs
 (:class:`probing.samples.InputKey`, written and encoded as the store's) on the store's own
-extraction path, with an optional :class:`~probing.causal.intervene.Edit` in place:
+extraction path, with an optional :class:`~probing.causality.intervene.Edit` in place:
 
 * Qwen3-VL (the fast path, :class:`probing.extract.engine.PrefixCacheEngine`): per image, the
   vision encoder and the image prefix's KV cache once, the text suffixes batched on it; the
@@ -16,7 +16,7 @@ extraction path, with an optional :class:`~probing.causal.intervene.Edit` in pla
 Items are batched as the extraction batches them (grouped by image, sorted by token length,
 ``batch_size`` per pass). Each run gives the last-token state of every layer ``[n, L+1, d]``,
 and, against reference log-probabilities (e.g. the unedited run's), the per-item next-token
-shifts (:func:`probing.causal.readouts.next_token_shift`); the log-probabilities themselves are
+shifts (:func:`probing.causality.readouts.next_token_shift`); the log-probabilities themselves are
 kept on request.
 
 Example:
@@ -44,8 +44,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from probing.causal.intervene import Edit, edited
-from probing.causal.readouts import SHIFTS, log_probs, next_token_shift
+from probing.causality.intervene import Edit, edited
+from probing.causality.readouts import SHIFTS, log_probs, next_token_shift
 from probing.extract.early_exit import decoder_stack
 from probing.extract.engine import PrefixCacheEngine
 from probing.extract.generic import GenericEngine
@@ -60,7 +60,7 @@ Tensor = torch.Tensor
 class RunOutput:
     """One run over ``n`` items: ``states`` ``[n, L+1, d]`` float32 (the last prompt token of
     every ``hidden_states`` entry), ``logprobs`` ``[n, V']`` (when kept), and ``shifts[name]``:
-    the per-item :data:`~probing.causal.readouts.SHIFTS` against each reference."""
+    the per-item :data:`~probing.causality.readouts.SHIFTS` against each reference."""
 
     states: np.ndarray
     logprobs: Tensor | None = None
