@@ -3,9 +3,9 @@
 Run it in a clone after ``make demo``: every fenced ``bash`` and ``python`` block runs in order
 from the clone's root, with ``.venv/bin`` first on ``PATH``; a page's ``python`` blocks share
 one interpreter, as in a notebook (a later block may use an earlier one's names). The quick
-start and the install blocks (those starting ``make`` or ``python3 -m venv``) are left out, since they made
-the clone's state; ``text`` blocks (synopses, the paper's runs) are not examples. Stops at the
-first example that fails and exits 1, naming its page and line.
+start and the install blocks (those starting ``make`` or ``python3 -m venv``) are left out,
+since they made the clone's state; ``text`` blocks (synopses, the paper's runs) are not
+examples. Stops at the first example that fails and exits 1, naming its page and line.
 
     .venv/bin/python tests/examples/check_examples.py README.md docs/act.md
 """
