@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from affprobe.io import shown_path
 from prompts.splits import held_out_phrasings
 
 #: What the report says of a router that records no layer choice.
@@ -110,7 +111,7 @@ def rows_sentence(rows: dict[str, Any], data: str | os.PathLike[str]) -> str:
             f"({rows['instructions']} instructions, never used to fit it; the router's seed "
             f"{rows['router_seed']}, read from {rows['split_source']}) x "
             f"{rows['frames_per_object']} {rows['shown_split']} frame(s) of each object of "
-            f"`{data}` ({rows['frames']} frames)")
+            f"`{shown_path(data)}` ({rows['frames']} frames)")
 
 
 def layer_choice(router: Any) -> dict[str, Any]:

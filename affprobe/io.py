@@ -100,6 +100,22 @@ def cache_dir() -> Path:
     return Path(base) / "affprobe"
 
 
+def shown_path(path: str | os.PathLike[str]) -> str:
+    """``path`` as a report shows it: inside :func:`cache_dir`, relative to ``$AFFPROBE_CACHE``
+    (so a report reads the same on every machine), else as given.
+
+    Example:
+        >>> shown_path(cache_dir() / "synthetic-v1")
+        '$AFFPROBE_CACHE/synthetic-v1'
+        >>> shown_path("runs/synth")
+        'runs/synth'
+    """
+    resolved, cache = Path(path).resolve(), cache_dir().resolve()
+    if resolved.is_relative_to(cache):
+        return "$AFFPROBE_CACHE/" + resolved.relative_to(cache).as_posix()
+    return str(path)
+
+
 def fsync_path(path: str | os.PathLike[str]) -> None:
     """Flush a file's or a folder's data to the disk (``fsync``)."""
     fd = os.open(path, os.O_RDONLY)

@@ -163,8 +163,7 @@ def run_predict(args: argparse.Namespace) -> int:
         if result.skipped:
             text = result.skipped
         elif "packets" in result.files:  # the details are in the file: name it, briefly
-            text = (f"{len(found)} packets ({', '.join(found)})" if found
-                    else "no class above tau")
+            text = f"packets: {', '.join(found)}" if found else "no class above tau"
         else:
             text = "; ".join(packet_text(p, result.note(p)) for p in result.packets) or \
                 "no class above tau"

@@ -92,8 +92,9 @@ def plot_curves(
 ) -> Any:
     """Fig. 2: the three validation curves of each run against its epochs (three panels)."""
     labels = list(labels) if labels is not None else [Path(p).parent.name for p in metrics_files]
-    if axes is None:
-        fig, axes = new_figure(len(PANELS), width=4.2, height=3.2, layout="tight")
+    own = axes is None
+    if own:
+        fig, axes = new_figure(len(PANELS), width=4.2, height=3.2, layout="constrained")
     else:
         fig, axes = figure_and_axes(_flat(axes))
     if len(axes) != len(PANELS):
@@ -104,11 +105,17 @@ def plot_curves(
             values = columns.get(key, [])
             if any(not math.isnan(v) for v in values):
                 ax.plot(columns["epoch"], values, marker="o", markersize=3, label=label)
+    from matplotlib.ticker import MaxNLocator  # lazy: as the module's other matplotlib use
+
     for ax, (_, title) in zip(axes, PANELS, strict=True):
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole numbers
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    if len(metrics_files) > 1:
+    if len(metrics_files) > 1 and own:  # below the panels: inside one it hides curves
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=3,
+                   fontsize=8, frameon=False)
+    elif len(metrics_files) > 1:
         axes[0].legend(fontsize=8)
     if path is not None:
         save_figure(fig, path, dpi=110)

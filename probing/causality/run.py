@@ -47,9 +47,16 @@ import numpy as np
 import pandas as pd
 
 from affprobe.device import default_threads, resolve_device, torch_threads
-from affprobe.io import read_json, run_info, to_jsonable, write_json, write_text
+from affprobe.io import is_temporary, read_json, run_info, to_jsonable, write_json, write_text
 from affprobe.kinds import PROBE_CAUSAL
-from affprobe.runfolder import mark_folder, output_folder, read_run_record, remove_within
+from affprobe.runfolder import (
+    is_within,
+    mark_folder,
+    output_folder,
+    read_run_record,
+    remove_temporaries,
+    remove_within,
+)
 from probing.causality.config import CausalConfig
 from probing.causality.effects import STATES, leace_rows, patch_rows, probe_rows
 from probing.causality.outputs import (
@@ -106,9 +113,22 @@ def _same_store(previous: dict[str, Any], plan: Plan) -> bool:
     return bool(previous.get("config", {}).get("store") == plan.config.store)
 
 
+def _remove_leftovers(folder: Path) -> None:
+    """Remove the temporaries a killed run left in ``chunks/``, ``states/`` and each erased
+    store (``output_folder`` removes those in the folder itself); never through a link."""
+    states = folder / STATES
+    below = [folder / CHUNKS, states]
+    if is_within(states, folder) and states.is_dir():
+        below += sorted(p for p in states.iterdir() if p.is_dir() and not is_temporary(p))
+    for sub in below:
+        if is_within(sub, folder) and sub.is_dir():
+            remove_temporaries(sub)
+
+
 def _start(folder: Path, plan: Plan, replace_changed: bool = False) -> None:
     """Resume, or discard, what the folder holds (a run with other settings: refused, or with
     ``replace_changed`` discarded); then mark it as this run's."""
+    _remove_leftovers(folder)
     config = plan.config
     previous = read_run_record(folder)
     partial = (folder / CHUNKS).is_dir() or (folder / STATES).is_dir()

@@ -139,7 +139,7 @@ def test_a_portrait_gets_no_3d_point_from_guessed_intrinsics(photo_set, narrow_r
     assert err.count("\n") == 1 and note in err and str(image) in err
     packet, = _packets_json(tmp_path / "guessed", "portrait.png")["packets"]
     assert packet["found"] and packet["point"] is None and note in packet["point_note"]
-    assert "no 3-D point" in stdout
+    assert f"{image}: packets: grasp -> " in stdout  # the details are in the JSON file
     k = (60.0, 60.0, 23.5, 47.5)  # given: isotropic, so the point is computed from them
     code, _, err = segment([*argv, str(tmp_path / "given"), "--intrinsics", ",".join(map(str, k))])
     assert code == 0 and err == "", err
