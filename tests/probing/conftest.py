@@ -118,3 +118,57 @@ def planted():
         IDENTITY=IDENTITY,
         MERGED=MERGED,
     )
+
+
+@pytest.fixture
+def release_holder():
+    """``release(holder, fifo)``: let a forked run that blocks writing its fault log to ``fifo``
+    (``AFFPROBE_FAULT`` log as a named pipe) go on to its end, and wait for it (exit code 0)."""
+    import os
+    import threading
+
+    def release(holder, fifo) -> None:
+        reader = os.open(fifo, os.O_RDWR)  # now its boundaries get through
+
+        def drain() -> None:
+            while not os.read(reader, 1 << 16).endswith(b"\0"):
+                pass
+
+        draining = threading.Thread(target=drain)
+        draining.start()
+        holder.join(120)
+        os.write(reader, b"\0")
+        draining.join(10)
+        os.close(reader)
+        assert holder.exitcode == 0
+
+    return release
+
+
+@pytest.fixture
+def causal_keys():
+    """``keys(last, layers, seeds, refit)``: every (method, layer, seed, readout, read_layer)
+    record of a ``probe causal`` run with LEACE and patching over ``hidden_states`` 0..last,
+    written out from the readouts the issue names (``refit``: the refitted probes too)."""
+
+    def keys(last: int, layers, seeds, refit: bool) -> set:
+        out = set()
+        for seed in seeds:
+            for m in range(last + 1):
+                out |= {("probe", m, seed, "accuracy", m),
+                        ("probe", m, seed, "chance_majority", m)}
+            for layer in layers:
+                out |= {("leace", layer, seed, name, last)
+                        for name in ("kl", "tv", "top1_change")}
+                out |= {("leace", layer, seed, "train_cross_cov", layer),
+                        ("leace", layer, seed, "rank", layer),
+                        ("patch", layer, seed, "pairs", layer)}
+                later = range(layer, last + 1)
+                out |= {("leace", layer, seed, "probe_accuracy", m) for m in later}
+                out |= {("leace", layer, seed, "refit_accuracy", m) for m in later if refit}
+                out |= {("patch", layer, seed, "interchange_accuracy", m) for m in later}
+                out |= {("patch", layer, seed, name, last)
+                        for name in ("kl_to_source", "kl_to_base", "moved_to_source")}
+        return out
+
+    return keys

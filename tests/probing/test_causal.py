@@ -339,26 +339,8 @@ def test_fast_action_tokens_are_read_by_name(tiny_model_dir):
 # --- 4. probe causal end to end ---------------------------------------------------------------
 
 
-def _expected_keys(last: int, layers, seeds):
-    keys = set()
-    for seed in seeds:
-        for m in range(last + 1):
-            keys |= {("probe", m, seed, "accuracy", m), ("probe", m, seed, "chance_majority", m)}
-        for layer in layers:
-            keys |= {("leace", layer, seed, name, last) for name in ("kl", "tv", "top1_change")}
-            keys |= {("leace", layer, seed, "train_cross_cov", layer),
-                     ("leace", layer, seed, "rank", layer), ("patch", layer, seed, "pairs", layer)}
-            for m in range(layer, last + 1):
-                keys |= {("leace", layer, seed, "probe_accuracy", m),
-                         ("leace", layer, seed, "refit_accuracy", m),
-                         ("patch", layer, seed, "interchange_accuracy", m)}
-            keys |= {("patch", layer, seed, name, last)
-                     for name in ("kl_to_source", "kl_to_base", "moved_to_source")}
-    return keys
-
-
 def test_probe_causal_end_to_end(causal_store, causal_set, tiny_model_dir, tmp_path, capsys,
-                                 one_torch_thread):
+                                 causal_keys, one_torch_thread):
     from probing.config import ExtractConfig, SweepConfig
     from probing.extract import extract_store
     from probing.layer_sweep import sweep
@@ -372,7 +354,7 @@ def test_probe_causal_end_to_end(causal_store, causal_set, tiny_model_dir, tmp_p
     keys = list(zip(table["method"], table["layer"], table["seed"], table["readout"],
                     table["read_layer"], strict=True))
     assert len(keys) == len(set(keys))
-    assert set(keys) == _expected_keys(4, (1, 4), (41,))
+    assert set(keys) == causal_keys(4, (1, 4), (41,), refit=True)
     assert set(table["model"]) == {"tiny"} and set(table["condition"]) == {"full"}
 
     leace = table[(table["method"] == "leace") & (table["readout"] != "rank")]

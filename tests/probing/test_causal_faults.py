@@ -27,7 +27,6 @@ import json
 import os
 import shutil
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -170,7 +169,7 @@ def run_holding_the_folder(store: Path, out: Path, fifo: Path) -> None:
 
 
 def test_a_second_process_on_the_folder_is_refused_and_the_first_is_unaffected(
-        reference, tiny_store, tmp_path, capsys):
+        reference, tiny_store, tmp_path, capsys, release_holder):
     """The first run holds the lock with its ``run.json`` half committed; this process (through
     the command line) is refused in one line naming the holder's PID, leaves the first run's
     temporary alone, and the first then finishes into the uninterrupted run's bytes."""
@@ -196,19 +195,7 @@ def test_a_second_process_on_the_folder_is_refused_and_the_first_is_unaffected(
         with pytest.raises(FolderInUseError):
             run_causal(tiny_store.path, out, controls=3)  # other settings: refused the same way
         assert temporaries(out) == pending and not (out / "run.json").exists()
-        reader = os.open(fifo, os.O_RDWR)  # now the first run's boundaries get through
-
-        def drain() -> None:
-            while not os.read(reader, 1 << 16).endswith(b"\0"):
-                pass
-
-        draining = threading.Thread(target=drain)
-        draining.start()
-        holder.join(120)
-        os.write(reader, b"\0")
-        draining.join(10)
-        os.close(reader)
-        assert holder.exitcode == 0
+        release_holder(holder, fifo)
     finally:
         if holder.is_alive():
             os.kill(holder.pid, signal.SIGKILL)

@@ -109,25 +109,7 @@ def test_the_demo_shows_a_real_weights_text_baseline(demo_run):
     assert "| minilm (L6, text only) | instruction_only |" in text  # linear vs MLP
 
 
-def _causal_keys(last: int, layers, seed: int) -> set:
-    """Every (method, layer, seed, readout, read_layer) of a `probe causal` run without refitted
-    probes (``refit`` off), LEACE and patching."""
-    keys = set()
-    for m in range(last + 1):
-        keys |= {("probe", m, seed, "accuracy", m), ("probe", m, seed, "chance_majority", m)}
-    for layer in layers:
-        keys |= {("leace", layer, seed, name, last) for name in ("kl", "tv", "top1_change")}
-        keys |= {("leace", layer, seed, "train_cross_cov", layer),
-                 ("leace", layer, seed, "rank", layer), ("patch", layer, seed, "pairs", layer)}
-        keys |= {("leace", layer, seed, "probe_accuracy", m) for m in range(layer, last + 1)}
-        keys |= {("patch", layer, seed, "interchange_accuracy", m)
-                 for m in range(layer, last + 1)}
-        keys |= {("patch", layer, seed, name, last)
-                 for name in ("kl_to_source", "kl_to_base", "moved_to_source")}
-    return keys
-
-
-def test_the_demo_shows_probe_causal_on_tiny(demo_run):
+def test_the_demo_shows_probe_causal_on_tiny(demo_run, causal_keys):
     """The demo runs `probe causal` on tiny (layers 1 and 3, seed 41, 5 controls) into
     out/causal/: causal.csv holds every record of that run and no other, its LEACE controls are
     5 draws of rank 6 (7 affordances), and REPORT.md shows its section (figure, the random-model
@@ -137,7 +119,8 @@ def test_the_demo_shows_probe_causal_on_tiny(demo_run):
     last = open_store(out / "stores" / "tiny").states("full").shape[1] - 1
     keys = list(zip(table["method"], table["layer"], table["seed"], table["readout"],
                     table["read_layer"], strict=True))
-    assert len(keys) == len(set(keys)) and set(keys) == _causal_keys(last, (1, 3), 41)
+    assert len(keys) == len(set(keys))
+    assert set(keys) == causal_keys(last, (1, 3), (41,), refit=False)
     assert set(table["model"]) == {"tiny"} and set(table["condition"]) == {"full"}
     assert (table.loc[table["readout"] == "rank", "value"] == 6).all()
     leace = table[(table["method"] == "leace") & (table["readout"] == "kl")]

@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -222,7 +221,7 @@ def test_a_read_only_output_folder_fails_in_one_line_before_the_model_loads(
 
 
 def test_a_second_process_on_the_folder_is_refused_and_the_first_is_unaffected(
-    reference, fault_set, tiny_env, tmp_path, forked
+    reference, fault_set, tiny_env, tmp_path, forked, release_holder
 ):
     """The first run blocks at its first write boundary (its fault log is a FIFO nobody reads
     yet), holding the folder's lock; a second run is refused by folder and PID; then the first
@@ -255,19 +254,7 @@ def test_a_second_process_on_the_folder_is_refused_and_the_first_is_unaffected(
         )
         with pytest.raises(FolderInUseError):  # this process too
             extract(out, *fault_set)
-        reader = os.open(fifo, os.O_RDWR)  # now its boundaries get through
-
-        def drain() -> None:
-            while not os.read(reader, 1 << 16).endswith(b"\0"):
-                pass
-
-        draining = threading.Thread(target=drain)
-        draining.start()
-        holder.join(120)
-        os.write(reader, b"\0")
-        draining.join(10)
-        os.close(reader)
-        assert holder.exitcode == 0
+        release_holder(holder, fifo)
     finally:
         if holder.is_alive():
             os.kill(holder.pid, signal.SIGKILL)
