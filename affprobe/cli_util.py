@@ -12,9 +12,8 @@ from affprobe.errors import debug, one_line
 
 
 class Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose usage errors are one line naming the command and ``--help``,
-    and whose help shows every default (:class:`argparse.ArgumentDefaultsHelpFormatter` is not
-    used: :func:`affprobe.config.add_config_arguments` writes the defaults into the help)."""
+    """An ``ArgumentParser`` whose usage errors are one line naming the command and its
+    ``--help`` (sub-command parsers inherit the class)."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
