@@ -357,7 +357,15 @@ def test_a_finished_sweep_or_report_is_replaced_only_with_overwrite(sweeps, tmp_
     assert "sweep" in _refused(capsys, out)
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.name in first} == first
     assert main([*argv, "--overwrite"]) == 0
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name in first} == first
+    again = {p.name: p.read_bytes() for p in out.iterdir() if p.name in first}
+    assert {k: v for k, v in again.items() if k != "run.json"} == {
+        k: v for k, v in first.items() if k != "run.json"}
+
+    def settings(record: bytes) -> dict:  # run.json but its time of writing (and its seal)
+        return {k: v for k, v in json.loads(record).items()
+                if k not in ("created", "record_sha256")}
+
+    assert settings(again["run.json"]) == settings(first["run.json"])
 
     report_argv = ["report", "--results", str(out), "--out", str(report_out)]
     assert main(report_argv) == 0
