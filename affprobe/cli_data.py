@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+from affprobe.cli_util import add_progress_flag
 from affprobe.config import add_config_arguments, config_from_arguments
 from affprobe.synth import SynthConfig, render_dataset
 from affprobe.umd import check_taxonomy
@@ -20,8 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     synth.add_argument("--out", required=True, metavar="DIR",
                        help="output folder (must be absent or empty)")
-    synth.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
-                       help="show the progress bar (default: --progress)")
+    add_progress_flag(synth)
     synth.set_defaults(func=_synth, spec=add_config_arguments(synth, SynthConfig))
 
     check = subparsers.add_parser(

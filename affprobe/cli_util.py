@@ -50,6 +50,14 @@ def given(args: argparse.Namespace) -> frozenset[str]:
     return frozenset(getattr(args, GIVEN, ()))
 
 
+def add_progress_flag(parser: Any) -> None:
+    """``--progress/--no-progress`` (dest ``progress``, default on): ``--no-progress`` hides
+    the bars; results and one-line notices print either way. ``parser``: a parser or group."""
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                        help="show the progress bars; results and notices print either way "
+                             "(default: --progress)")
+
+
 def add_overwrite_flag(parser: argparse.ArgumentParser) -> None:
     """``--overwrite``: replace the outputs a finished run of the same command left in --out."""
     parser.add_argument("--overwrite", action="store_true",

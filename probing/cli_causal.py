@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import argparse
 
+from affprobe.cli_util import add_progress_flag
 from affprobe.config import add_config_arguments, config_from_arguments
 from probing.causality.config import CausalConfig
-from probing.cli_common import add_progress_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace, config: CausalConfig) -> int:
     from probing.causality.run import causal  # lazy: `probe --help` loads no torch
 
-    result = causal(config, args.out, progress=not args.no_progress)
+    result = causal(config, args.out, progress=args.progress)
     print(f"wrote {result.folder / 'causal.csv'} ({len(result.table)} rows), "
           f"{result.folder / 'REPORT.md'}")
     return 0

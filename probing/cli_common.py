@@ -1,5 +1,5 @@
-"""What the ``probe`` sub-commands share on the command line: ``--no-progress``, and the refusal of
-flags given for a probe the command does not fit.
+"""What the ``probe`` sub-commands share on the command line: the refusal of flags given for a
+probe the command does not fit.
 
 A flag counts as given when it is on the command line, whatever its value (``--linear-c 1.0``
 too): :func:`track_given` has the tracked flags record their use
@@ -33,12 +33,6 @@ PROBE_PREFIXES = {"linear": "--linear-", "mlp": "--mlp-"}
 PROBE_NAMES = {"linear": "linear probe", "mlp": "MLP probe"}
 #: The flags that apply only to ``probe router --layer best``.
 CHOICE_PREFIX = "--validation-"
-
-
-def add_progress_flag(parser: argparse.ArgumentParser) -> None:
-    """``--no-progress``: hide the progress bars (the lines saying what runs stay)."""
-    parser.add_argument("--no-progress", action="store_true",
-                        help="hide the progress bars (default: shown)")
 
 
 def _tracked(flag: str) -> bool:

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import argparse
 
+from affprobe.cli_util import add_progress_flag
 from affprobe.config import add_config_arguments, config_from_arguments
 from affprobe.distributed import is_main_process
-from probing.cli_common import add_progress_flag
 from probing.config import ExtractConfig
 
 
@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace, config: ExtractConfig) -> int:
     from probing.extract import extract_store  # lazy: keeps `probe --help` fast
 
-    store = extract_store(config, progress=not args.no_progress)
+    store = extract_store(config, progress=args.progress)
     if is_main_process():  # under torchrun, rank 0 reports
         print(store.describe())
     return 0

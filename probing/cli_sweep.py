@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from affprobe.cli_util import add_overwrite_flag
+from affprobe.cli_util import add_overwrite_flag, add_progress_flag
 from affprobe.config import add_config_arguments, config_from_arguments
-from probing.cli_common import add_progress_flag, read_config, track_given
+from probing.cli_common import read_config, track_given
 from probing.config import ReportConfig, RunConfig, SweepConfig
 from probing.vocab import DEMO_FOLDER
 
@@ -96,7 +96,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _sweep(args: argparse.Namespace, config: SweepConfig) -> int:
     from probing.layer_sweep import sweep  # lazy: keeps `probe --help` fast
 
-    result = sweep(args.store, args.out, config, progress=not args.no_progress,
+    result = sweep(args.store, args.out, config, progress=args.progress,
                    overwrite=args.overwrite)
     print(f"wrote {len(result.results)} results to {result.out}")
     return 0
@@ -113,7 +113,7 @@ def _report(args: argparse.Namespace, config: ReportConfig) -> int:
 def _run(args: argparse.Namespace, config: RunConfig) -> int:
     from probing.pipeline import run  # lazy: keeps `probe --help` fast
 
-    print(f"wrote {run(config.validate(), progress=not args.no_progress)}")
+    print(f"wrote {run(config.validate(), progress=args.progress)}")
     return 0
 
 
@@ -121,6 +121,6 @@ def _demo(args: argparse.Namespace) -> int:
     from probing.pipeline import demo  # lazy: keeps `probe --help` fast
 
     start = time.perf_counter()
-    path = demo(args.out, progress=not args.no_progress)
+    path = demo(args.out, progress=args.progress)
     print(f"wrote {path} in {time.perf_counter() - start:.0f} s")
     return 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from affprobe.cli_util import add_progress_flag
 from affprobe.config import add_config_arguments, config_from_arguments
 from segmentation.plan import ProtocolConfig
 
@@ -45,9 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--out", default="reports/segmentation-demo", metavar="DIR",
                    help="report folder, written again on every demo (default: "
                         "reports/segmentation-demo)")
-    d.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
-                   help="show the progress bars; the results print either way (default: "
-                        "--progress)")
+    add_progress_flag(d)
     d.set_defaults(func=_demo)
 
 

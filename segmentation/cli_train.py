@@ -13,7 +13,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from affprobe.cli_util import add_overwrite_flag, given, record_given
+from affprobe.cli_util import add_overwrite_flag, add_progress_flag, given, record_given
 from affprobe.config import ConfigSpec, add_config_arguments, config_from_arguments
 from affprobe.distributed import is_main_process
 from affprobe.io import write_json
@@ -41,9 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     groups["run"].add_argument("--stop-after", type=int, metavar="EPOCH",
                                help="stop after this epoch (continue later with --resume) "
                                     "(default: train every epoch of the schedule)")
-    groups["run"].add_argument("--progress", action=argparse.BooleanOptionalAction,
-                               default=True, help="show the progress bars; the per-epoch "
-                                                  "lines print either way (default: --progress)")
+    add_progress_flag(groups["run"])  # the per-epoch lines print either way
     _defaults_on_resume(p, spec)
     p.set_defaults(func=_train, spec=spec)
 
