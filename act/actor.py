@@ -84,11 +84,12 @@ class ActResult:
     timings: dict[str, float] = field(default_factory=dict)
     prediction: Any = None  # segmentation.predict.Prediction (full-frame maps; not in JSON)
     point_note: str | None = None  # why the packets found with depth have no 3-D point
+    route_note: str | None = None  # why there are no packets: a router of other classes
 
     @property
     def packet(self) -> Any:
-        """The grasp packet of the routed class."""
-        return self.packets[0]
+        """The grasp packet of the routed class (None for a route alone)."""
+        return self.packets[0] if self.packets else None
 
     def as_dict(self) -> dict[str, Any]:
         x0, y0, side = self.window
@@ -108,6 +109,7 @@ class ActResult:
             "fit": self.fit,
             "window": {"x0": x0, "y0": y0, "side": side},
             "timings": dict(self.timings),
+            **({"route_note": self.route_note} if self.route_note else {}),
         }
 
     def _point_note(self, packet: Any) -> str | None:
@@ -129,6 +131,8 @@ class ActResult:
             lines.append(f"  {packet.task}: pixel {packet.pixel}{point}{normal}")
             if self._point_note(packet):
                 lines.append(f"    no 3-D point: {self._point_note(packet)}")
+        if self.route_note:
+            lines.append(f"  {self.route_note}")
         lines.append("  " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in self.timings.items()))
         return "\n".join(lines)
 
@@ -199,10 +203,6 @@ class Actor:
                  tau: float | None = None, fit: str = "auto", batch_size: int = 8,
                  models: dict[str, Any] | None = None) -> None:
         router.check_model(loaded)
-        unknown = [c for c in router.classes if c not in AFFORDANCES]
-        if unknown:
-            raise ValueError(f"router classes {unknown} are not affordances of the taxonomy "
-                             f"({', '.join(AFFORDANCES)})")
         self.loaded, self.router, self.decoder, self.train_config = (loaded, router, decoder,
                                                                      train_config)
         self.tau = DEFAULT_TAU if tau is None else float(tau)
@@ -313,8 +313,19 @@ class Actor:
                     yield self._answer(query, row, decoded, intrinsics, top_k,
                                        vla_s / len(batch), router_s / len(batch))
 
+    @property
+    def route_note(self) -> str | None:
+        """Why this actor answers with the route alone, or None when its router's classes are
+        the affordances the decoder has maps for."""
+        if self.router.routes_affordances:
+            return None
+        return (f"route only: the router's classes ({', '.join(self.router.classes)}) are not "
+                f"affordances the decoder has maps for ({', '.join(AFFORDANCES)})")
+
     def _answer(self, query: Query, row: np.ndarray, decoded: dict[str, tuple[Any, float]],
                 intrinsics: Any, top_k: int, vla_s: float, router_s: float) -> ActResult:
+        if self.route_note:
+            return self._route_only(query, row, top_k, vla_s, router_s)
         rgb, image = _rgb(query.image)
         key = image if image is not None else f"id:{id(query.image)}"
         start = time.perf_counter()
@@ -346,6 +357,22 @@ class Actor:
             intrinsics_source=source, fit=prediction.fit, window=prediction.window,
             timings=timings, prediction=prediction,
             point_note=point_note if depth is not None else None)
+
+    def _route_only(self, query: Query, row: np.ndarray, top_k: int, vla_s: float,
+                    router_s: float) -> ActResult:
+        """The answer of a router whose classes the decoder has no maps for: the route."""
+        order = np.argsort(-row, kind="stable")[:top_k]
+        ranked = [self.router.classes[i] for i in order]
+        image = str(query.image) if isinstance(query.image, (str, os.PathLike)) else None
+        timings = {"vla": vla_s, "router": router_s, "decoder": 0.0, "packet": 0.0,
+                   "total": vla_s + router_s}
+        return ActResult(
+            instruction=query.instruction, image=image, depth=None,
+            probabilities={c: float(p) for c, p in zip(self.router.classes, row, strict=True)},
+            routed=ranked[0], routed_id=int(self.router.class_ids[order[0]]), ranked=ranked,
+            packets=[], layer=int(self.router.layer), intrinsics=(0.0, 0.0, 0.0, 0.0),
+            intrinsics_source="none", fit="none", window=(0, 0, 0), timings=timings,
+            route_note=self.route_note)
 
     def overlay(self, result: ActResult, image: ImageLike) -> np.ndarray:
         """RGB overlay of ``result`` on ``image`` (:func:`act.overlay.render_act_overlay`):

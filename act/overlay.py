@@ -104,7 +104,9 @@ def header_lines(result: Any, tau: float) -> list[str]:
             lines.append(f"no packet: {why}")
         else:
             lines.append(f"no packet for {packet.task}: {why}")
-    if not result.packets:
+    if getattr(result, "route_note", None):
+        lines.append(result.route_note)
+    elif not result.packets:
         lines.append("no packet: none asked for")
     return lines
 
@@ -129,6 +131,8 @@ def _markers(draw: Any, result: Any, scale: int, font: Any) -> None:
     def at(u: float, v: float) -> tuple[float, float]:
         return (u + 0.5) * scale - 0.5, (v + 0.5) * scale - 0.5
 
+    if result.prediction is None:  # a route alone: the decoder did not run
+        return
     x0, y0, side = result.prediction.window
     draw.rectangle([x0 * scale, y0 * scale, (x0 + side) * scale - 1, (y0 + side) * scale - 1],
                    outline=(255, 255, 255))

@@ -178,7 +178,9 @@ class Interval:
 
     def __str__(self) -> str:
         def end(x: float) -> str:
-            return "inf" if x == math.inf else "-inf" if x == -math.inf else f"{x:g}"
+            if math.isinf(x):
+                return "inf" if x > 0 else "-inf"
+            return str(int(x)) if x == int(x) else f"{x:g}"
 
         return (f"{'(' if self.low_open else '['}{end(self.low)}, {end(self.high)}"
                 f"{')' if self.high_open else ']'}")

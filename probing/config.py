@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 from affprobe.config import argument_type, check_numbers, device_option, nested, option
 from affprobe.device import check_device
@@ -40,7 +41,7 @@ from probing.extract.config import ExtractConfig  # nested below; users import i
 from probing.flags import MODEL_METAVAR
 from probing.probes.settings import LinearSettings, MLPSettings  # nested below; users import here
 from probing.vocab import PROBES, at_least, check_probe
-from prompts.splits import SPLIT_KINDS
+from prompts.splits import HELD_OUT_GROUPS, check_split_kind
 
 LAYER_SPEC_HELP = "all, last, a list 0,15,28 or an inclusive range 10:20"
 MIXED_HELP = ("compare stores extracted with different settings that change the states (image "
@@ -98,6 +99,17 @@ def parse_layers(spec: str, num_states: int, what: str = "the store") -> list[in
     return sorted(set(layers))
 
 
+#: Seeds of splits and MLP initialisations (``numpy.random.RandomState`` takes 32-bit seeds).
+SEED_INTERVAL = "[0, 4294967295]"
+
+
+def held_out_option() -> Any:
+    """The ``--held-out-groups`` option of every command that splits a store."""
+    return option(HELD_OUT_GROUPS, metavar="K", interval="[1, inf)",
+                  help="groups the phrase split holds out of each (object, label); the paper's "
+                  "3 of each pair's 10 phrasings")
+
+
 @dataclass
 class SweepConfig:
     """What a sweep runs; written to ``run.json`` next to its results.
@@ -106,8 +118,11 @@ class SweepConfig:
         layers: ``all``, ``last``, a list ``0,15,28`` or an inclusive range ``10:20``.
         probes: any of ``linear``, ``mlp``.
         seeds: one split (and MLP initialisation) per seed.
-        split: ``phrase`` (held-out phrasings, the paper's protocol) or ``instance`` (held-out
-            images; leaks identical instruction strings, kept to show the leak).
+        split: ``phrase`` (held-out groups of each (object, label): phrasings, the paper's
+            protocol), ``column:NAME`` (held-out values of an index column, e.g. a scene) or
+            ``instance`` (held-out images; leaks identical instruction strings, kept to show
+            the leak); :mod:`prompts.splits`.
+        held_out_groups: the groups ``phrase`` holds out of each (object, label) cell.
         mlp_layers: layers for the MLP (same syntax), None = ``layers``.
         permutations, bootstrap: resamples for Delta's p-value and interval (0 = skip).
         control_task: also fit the control task and report selectivity.
@@ -126,12 +141,14 @@ class SweepConfig:
     probes: tuple[str, ...] = option(("linear",), metavar="LIST", help="linear and/or mlp")
     seeds: tuple[int, ...] = option(
         (41, 42, 43), metavar="LIST", help="one split and MLP initialisation per seed",
-        interval="[0, inf)",
+        interval=SEED_INTERVAL,
     )
     split: str = option(
-        "phrase", choices=SPLIT_KINDS,
-        help="phrase: held-out phrasings (the paper's); instance: held-out images (leaks)",
+        "phrase", parse=argument_type(check_split_kind), metavar="KIND",
+        help="phrase: held-out groups of each (object, label), the paper's phrasings; "
+        "column:NAME: held-out values of an index column; instance: held-out images (leaks)",
     )
+    held_out_groups: int = held_out_option()
     mlp_layers: str | None = option(
         None, metavar="SPEC", help="layers for the MLP only, e.g. last (default: --layers)"
     )
@@ -172,10 +189,7 @@ class SweepConfig:
         bad = [p for p in self.probes if p not in PROBES]
         if bad or not self.probes:
             raise ValueError(f"unknown probe(s) {bad}; expected any of {', '.join(PROBES)}")
-        if self.split not in SPLIT_KINDS:
-            raise ValueError(
-                f"unknown split {self.split!r}; expected one of {', '.join(SPLIT_KINDS)}"
-            )
+        check_split_kind(self.split)
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {list(self.seeds)}")
         at_least("bootstrap", self.bootstrap, 0)
@@ -231,7 +245,8 @@ class RunConfig:
         text_baseline: a text-only model extracted on ``instruction_only`` with mean pooling
             (the report's text-only row), or None.
         extract: the extraction settings of both models (``run`` sets each one's ``model``,
-            ``checkpoint`` and ``out``, and gives the control the model's image transform).
+            ``checkpoint`` and ``out``, the sweep's ``split`` and ``held_out_groups`` for the
+            concept set's check, and gives the control the model's image transform).
         sweep: the sweep settings (default: linear and MLP probes).
         report: the report settings (``run`` sets its ``control``, and its ``allow_mixed`` to
             the sweep's).
@@ -254,7 +269,8 @@ class RunConfig:
         "with mean pooling: the report's text-only row",
     )
     extract: ExtractConfig = nested(
-        ExtractConfig, prefix="", exclude=("model", "out", "checkpoint")
+        ExtractConfig, prefix="", exclude=("model", "out", "checkpoint", "split",
+                                           "held_out_groups")
     )
     sweep: SweepConfig = nested(_run_sweep, prefix="")
     report: ReportConfig = nested(ReportConfig, prefix="report-",
@@ -326,7 +342,8 @@ class RouterConfig:
     probe: str = option("linear", choices=PROBES, help="the router's probe")
     seed: int = option(42, metavar="SEED",
                        help="the phrase split it is fitted and scored on (and the MLP's init)",
-                       interval="[0, inf)")
+                       interval=SEED_INTERVAL)
+    held_out_groups: int = held_out_option()
     validation_phrasings: int = option(
         2, metavar="N",
         help="with --layer best: training phrasings of each pair held out for validation",

@@ -32,48 +32,51 @@ import numpy as np
 import pandas as pd
 import torch
 
-from affprobe.taxonomy import PAIRS
 from probing.config import RouterConfig
 from probing.probes.linear import fit_linear_stack
 from probing.probes.mlp import fit_mlp_stack
+from prompts.splits import cell_groups, is_paper_index, row_units
 
 
-def _pairs(index: pd.DataFrame) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
-    """Each row's (object, affordance) pair, and the pairs present in taxonomy order."""
-    rows = list(zip(index["object"].astype(str), index["affordance"].astype(str), strict=True))
-    order = {pair: i for i, pair in enumerate(PAIRS)}
-    present = sorted(set(rows), key=lambda p: (order.get(p, len(order)), p))
-    return rows, present
+def _cells(index: pd.DataFrame) -> tuple[list[tuple[str, str]], list[Any], list[tuple[str, str]]]:
+    """Each row's (object, label) cell and group (:func:`prompts.splits.row_units`), and the
+    cells present in draw order (the taxonomy's on the paper's set)."""
+    rows, groups = row_units(index)
+    order = {cell: i for i, cell in enumerate(cell_groups(index))}
+    present = sorted(set(rows), key=lambda c: (order.get(c, len(order)), c))
+    return rows, groups, present
 
 
 def validation_masks(
     index: pd.DataFrame, train: np.ndarray, phrasings: int, seeds: Sequence[int]
 ) -> tuple[np.ndarray, np.ndarray, int | None]:
     """``(fit, validation, per_pair)``: ``[V, N]`` masks, one row per seed, splitting the
-    training rows ``train`` phrase-disjointly: ``phrasings`` of each pair's training phrasings
-    are validation rows, the rest are fitted on; ``per_pair`` is the number of training
-    phrasings each pair has (None when pairs differ).
+    training rows ``train`` group-disjointly: ``phrasings`` of each (object, label) cell's
+    training groups (the phrasings of a pair, on the paper's set) are validation rows, the rest
+    are fitted on; ``per_pair`` is the number of training groups each cell has (None when cells
+    differ).
 
-    Raises ``ValueError`` naming a pair with no more training phrasings than ``phrasings``.
+    Raises ``ValueError`` naming a cell with no more training groups than ``phrasings``.
     """
     train = np.asarray(train, dtype=bool)
-    rows, present = _pairs(index)
-    phrasing = index["phrasing"].astype(int).to_numpy()
+    rows, groups, present = _cells(index)
+    paper = is_paper_index(index)
     available = {}
-    for pair in present:
-        mine = np.array([r == pair for r in rows]) & train
-        available[pair] = sorted({int(k) for k in phrasing[mine]})
-        if len(available[pair]) <= phrasings:
+    for cell in present:
+        mine = [g for r, g, t in zip(rows, groups, train, strict=True) if t and r == cell]
+        available[cell] = sorted(set(mine)) if paper else list(dict.fromkeys(mine))
+        if len(available[cell]) <= phrasings:
             raise ValueError(
-                f"pair {pair} has {len(available[pair])} training phrasing(s); holding out "
-                f"{phrasings} for validation (--validation-phrasings) leaves none to fit on"
+                f"{'pair' if paper else '(object, label)'} {cell} has {len(available[cell])} "
+                f"training {'phrasing(s)' if paper else 'group(s)'}; holding out {phrasings} for "
+                "validation (--validation-phrasings) leaves none to fit on"
             )
     fits, validations = [], []
     for seed in seeds:
         rng = np.random.default_rng(seed)
-        held = {pair: {int(k) for k in rng.choice(ks, size=phrasings, replace=False)}
-                for pair, ks in available.items()}
-        validation = train & np.array([k in held[r] for r, k in zip(rows, phrasing, strict=True)])
+        held = {cell: {ks[int(i)] for i in rng.choice(len(ks), size=phrasings, replace=False)}
+                for cell, ks in available.items()}
+        validation = train & np.array([g in held[r] for r, g in zip(rows, groups, strict=True)])
         validations.append(validation)
         fits.append(train & ~validation)
     counts = {len(ks) for ks in available.values()}
@@ -125,6 +128,7 @@ def choose_layer(
         "chosen_on": "validation phrasings carved from the training phrasings; the test "
                      "phrasings are not used",
         "validation": {
+            "unit": "phrasings" if is_paper_index(index) else "groups",
             "phrasings_per_pair": config.validation_phrasings,
             "training_phrasings_per_pair": per_pair,
             "seeds": seeds,
@@ -139,13 +143,16 @@ def choose_layer(
 
 def choice_summary(choice: dict[str, Any], accuracy: float, seed: int) -> str:
     """One sentence: which layer, chosen on what, and the router's accuracy on what."""
-    scored = f"accuracy {accuracy:.3f} on the test phrasings (seed {seed})"
+    unit = (choice.get("validation") or {}).get("unit", "phrasings")
+    scored = f"accuracy {accuracy:.3f} on the test {unit} (seed {seed})"
     validation = choice.get("validation")
     if not validation:
         return f"layer {choice['layer']} given (--layer); {scored}"
+    unit = validation.get("unit", "phrasings")
+    cell = "pair" if unit == "phrasings" else "(object, label)"
     of = validation["training_phrasings_per_pair"]
-    of = f"each pair's {of}" if of else "each pair's"
+    of = f"each {cell}'s {of}" if of else f"each {cell}'s"
     seeds = ", ".join(str(s) for s in validation["seeds"])
-    return (f"layer {choice['layer']} chosen on validation phrasings "
-            f"({validation['phrasings_per_pair']} of {of} training phrasings, seeds {seeds}); "
+    return (f"layer {choice['layer']} chosen on validation {unit} "
+            f"({validation['phrasings_per_pair']} of {of} training {unit}, seeds {seeds}); "
             f"{scored}, unseen by the choice")

@@ -8,7 +8,8 @@ as ``results.csv``, ``summary.csv``, ``delta.csv`` and ``run.json`` (:mod:`probi
 ``out`` is opened before anything is computed (:func:`affprobe.runfolder.output_folder`: new,
 empty, or a ``probe sweep`` folder replaced only with ``overwrite``; writable, locked for the
 run), and every store file is checked
-against the size and SHA-256 its manifest records before a probe is fitted.
+against the size and SHA-256 its manifest records before a probe is fitted on it: the index
+when the stores open, each states file in the one pass that reads it (:meth:`Store.read_states`).
 
 Example:
     >>> config = SweepConfig(layers="1:3", seeds=(41,), bootstrap=100, permutations=100)
@@ -58,7 +59,14 @@ from probing.stats import (
 )
 from probing.store import SAMPLE_SET_KEYS, Store, memmap_states, open_store
 from probing.sweep_tables import RESULT_COLUMNS
-from prompts.splits import SPLIT_KINDS, split_samples
+from prompts.splits import (
+    HELD_OUT_GROUPS,
+    check_split_kind,
+    class_names,
+    label_column,
+    label_ids,
+    split_samples,
+)
 
 
 def load_stores(paths: Sequence[str | os.PathLike[str] | Store],
@@ -76,7 +84,7 @@ def load_stores(paths: Sequence[str | os.PathLike[str] | Store],
         raise ValueError("no stores given")
     stores = [p if isinstance(p, Store) else open_store(p) for p in paths]
     for store in stores:
-        store.verify()
+        store.verify([])  # the index; each states file as the sweep reads it (_load_layers)
     first = stores[0]
     seen: dict[str, Path] = {}
     for store in stores:
@@ -94,11 +102,12 @@ def load_stores(paths: Sequence[str | os.PathLike[str] | Store],
                     f"({key} {first.manifest.get(key)!r} vs {store.manifest.get(key)!r}); "
                     "extract both with the same prompts and images"
                 )
-        for column in ("sample_id", "affordance_id"):
-            if not np.array_equal(store.index[column].to_numpy(), first.index[column].to_numpy()):
+        for what, get in (("sample_id", lambda s: s.index["sample_id"].to_numpy()),
+                          ("label", lambda s: label_ids(s.index))):
+            if not np.array_equal(get(store), get(first)):
                 raise ValueError(
                     f"stores {first.path} and {store.path} list different samples "
-                    f"(index column {column!r} differs)"
+                    f"(index column {what!r} differs)"
                 )
         if not store.conditions:
             raise ValueError(f"store {store.path} has no condition files")
@@ -116,18 +125,20 @@ def _num_states(store: Store, condition: str) -> int:
 
 
 def _load_layers(store: Store, condition: str, layers: Sequence[int]):
-    """``[L, N, d]`` torch tensor of the chosen layers: a memory-mapped view of the states file
-    (consecutive layers: nothing is read before the fits need it) or a copy of the chosen ones.
+    """``[L, N, d]`` torch tensor of the chosen layers: a view of the states file, read into
+    memory in one pass that checks its size and SHA-256 (:meth:`Store.read_states`; a damaged
+    file raises ``CorruptFileError`` before any probe sees it), or a copy of the chosen layers.
 
     NaN and inf are refused by the fits (``probing.probes.NonFiniteStates``, turned into a
     message naming the file, layer and sample by ``_bad_states``), in the pass they make anyway.
     """
-    states = memmap_states(_states_file(store, condition), mode="c")
-    if states.shape[0] != len(store.index):
+    rows = memmap_states(_states_file(store, condition)).shape[0]  # the header alone
+    if rows != len(store.index):
         raise ValueError(
-            f"{store.path}/{condition}.safetensors has {states.shape[0]} rows; "
+            f"{store.path}/{condition}.safetensors has {rows} rows; "
             f"the index has {len(store.index)}"
         )
+    states = store.read_states(condition)
     X = torch.from_numpy(states).permute(1, 0, 2)  # [L + 1, N, d], a view
     if list(layers) == list(range(layers[0], layers[-1] + 1)):
         return X[layers[0] : layers[-1] + 1]
@@ -158,18 +169,19 @@ def _refusing_bad_states(store: Store, condition: str, layers: Sequence[int]) ->
 
 
 def make_splits(
-    index: pd.DataFrame, seeds: Sequence[int], kind: str, classes: np.ndarray
+    index: pd.DataFrame, seeds: Sequence[int], kind: str, classes: np.ndarray,
+    held_out: int = HELD_OUT_GROUPS,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``train, test`` masks ``[S, N]`` from ``prompts.splits.split_samples``, one row per seed.
+    """``train, test`` masks ``[S, N]`` from ``prompts.splits.split_samples``, one row per seed
+    (``held_out``: the groups ``phrase`` holds out of each (object, label) cell).
 
     Raises ``ValueError`` if a seed's split leaves a class without training or any test samples.
     """
-    if kind not in SPLIT_KINDS:
-        raise ValueError(f"unknown split {kind!r}; expected one of {', '.join(SPLIT_KINDS)}")
-    labels = index["affordance_id"].to_numpy()
+    check_split_kind(kind)
+    labels = label_ids(index)
     trains, tests = [], []
     for seed in seeds:
-        train, test = split_samples(index, seed, kind)
+        train, test = split_samples(index, seed, kind, held_out)
         train, test = np.asarray(train, dtype=bool), np.asarray(test, dtype=bool)
         missing = sorted(set(classes) - set(labels[train]))
         if missing:
@@ -188,7 +200,7 @@ def make_splits(
 class Task:
     """Labels and splits shared by every store of a sweep."""
 
-    classes: np.ndarray  # affordance ids, sorted; label k means classes[k]
+    classes: np.ndarray  # the label ids, sorted; label k means classes[k]
     y: np.ndarray  # [N] labels 0..K-1
     train: np.ndarray  # [S, N] bool
     test: np.ndarray  # [S, N] bool
@@ -196,10 +208,11 @@ class Task:
 
     @classmethod
     def build(cls, index: pd.DataFrame, config: SweepConfig) -> Task:
-        ids = index["affordance_id"].to_numpy()
+        ids = label_ids(index)
         classes = np.unique(ids)
         y = np.searchsorted(classes, ids)
-        train, test = make_splits(index, config.seeds, config.split, classes)
+        train, test = make_splits(index, config.seeds, config.split, classes,
+                                  config.held_out_groups)
         controls = None
         if config.control_task:
             controls = np.stack([control_labels(index, y, seed) for seed in config.seeds])
@@ -306,6 +319,25 @@ def ceiling_record(index: pd.DataFrame, task: Task, config: SweepConfig) -> dict
     }
 
 
+def class_record(index: pd.DataFrame, test: np.ndarray | None = None,
+                 seeds: Sequence[int] = ()) -> dict[str, Any]:
+    """What ``run.json`` says of the label: its column (the concept), the class names in id
+    order, each class's number of rows, and with ``test`` (``[S, N]`` masks of ``seeds``) its
+    test rows per seed."""
+    names = class_names(index)
+    ids = label_ids(index)
+
+    def counts(rows: np.ndarray) -> dict[str, int]:
+        found = pd.Series(ids[rows]).value_counts()
+        return {name: int(found.get(i, 0)) for i, name in names.items()}
+
+    record: dict[str, Any] = {"concept": label_column(index), "class_names": list(names.values()),
+                              "class_counts": counts(np.ones(len(ids), dtype=bool))}
+    if test is not None:
+        record["class_test_counts"] = {str(seed): counts(test[i]) for i, seed in enumerate(seeds)}
+    return record
+
+
 def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: Task,
                 iterations: dict):
     extra = {}
@@ -319,6 +351,7 @@ def _run_record(stores: Sequence[Store], config: SweepConfig, plan: Plan, task: 
         **extra,
         swept=_swept(plan),
         classes=[int(c) for c in task.classes],
+        **class_record(stores[0].index, task.test, config.seeds),
         iterations=iterations,
         split_sizes={
             str(seed): {"train": int(task.train[i].sum()), "test": int(task.test[i].sum())}

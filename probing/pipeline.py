@@ -56,6 +56,7 @@ from probing.models import ResolvedModel, check_checkpoint, num_hidden_states, r
 from probing.reports import check_report_source, write_report
 from probing.transforms import resolve_image_transform
 from probing.vocab import DEMO_FOLDER
+from prompts.concepts import SHIPPED
 
 DEMO_NOTE = (
     "Demo on two small *random* Qwen3-VL models (`tiny`, with `tiny-control` as its control) "
@@ -66,6 +67,15 @@ DEMO_CAUSAL_NOTE = (
     "`probe causal` on the small *random* model `tiny` and synthetic images: it shows the "
     "readout end to end; its numbers say nothing about whether Psi0 uses the affordance."
 )
+NAMED_OBJECT_NOTE = (
+    "The second shipped concept set, `named_object`: the same 340 instructions and images, "
+    "labelled with the object category the instruction is about (17 classes). Most "
+    "instructions name their object, so instruction_only can read the label off the text; "
+    "where a text-only model decodes it, the pipeline carries the label through. The tiny "
+    "model is *random*: its numbers say nothing about Psi0."
+)
+#: The concept demo's folder, inside the demo's folder.
+NAMED_OBJECT_FOLDER = "named_object"
 #: The folder of ``run``'s causal readout, inside its output folder.
 CAUSAL_FOLDER = "causal"
 BASELINE_NOTE = (
@@ -95,7 +105,7 @@ def extract_configs(
 
     The control gets the model's image transform (``--image-transform``, else the model's
     default), so both columns of Tab. 6 see the same pixels; the text baseline runs
-    ``instruction_only`` with mean pooling.
+    ``instruction_only`` with mean pooling; a concept set is checked for the sweep's split.
     """
     transform = config.extract.image_transform
     if transform is None:
@@ -104,7 +114,8 @@ def extract_configs(
     for model, checkpoint in config.models():
         extract = dataclasses.replace(
             config.extract, model=model, checkpoint=checkpoint, image_transform=transform,
-            out=str(Path(out) / "stores" / store_name(model)),
+            out=str(Path(out) / "stores" / store_name(model)), split=config.sweep.split,
+            held_out_groups=config.sweep.held_out_groups,
         )
         if model == config.text_baseline:
             extract = dataclasses.replace(extract, conditions=("instruction_only",), pool="mean",
@@ -188,6 +199,23 @@ def demo_causal_config(out: str | os.PathLike[str] = DEMO_FOLDER) -> CausalConfi
     probes (the erased runs cover the test rows only), on CPU in float32."""
     return CausalConfig(store=str(Path(out) / "stores" / store_name("tiny")), layers="1,3",
                         seeds=(41,), controls=5, refit=False, dtype="float32", device="cpu")
+
+
+def demo_named_object_config(out: str | os.PathLike[str] = DEMO_FOLDER) -> RunConfig:
+    """The concept demo: ``tiny`` (and ``minilm`` when installed) on the shipped
+    ``named_object`` set (:data:`prompts.concepts.SHIPPED`), linear probes on all layers, into
+    ``out/named_object/``."""
+    baseline = text_baseline_available()
+    return RunConfig(
+        model="tiny", out=str(Path(out) / NAMED_OBJECT_FOLDER),
+        text_baseline="minilm" if baseline else None,
+        extract=ExtractConfig(concepts=str(SHIPPED["named_object"]), dtype="float32",
+                              device="cpu"),
+        sweep=SweepConfig(probes=("linear",), device="cpu"),
+        report=ReportConfig(note=NAMED_OBJECT_NOTE,
+                            title="Concept probing report: which object does the instruction "
+                            "name?"),
+    )
 
 
 def demo(

@@ -86,11 +86,13 @@ def plot_accuracy_by_layer(
     ax: Any = None,
     path: str | os.PathLike[str] | None = None,
     note: str | None = None,
+    decoded: str | None = None,
 ) -> Any:
     """Accuracy (%) against layer per condition, one panel per model (Fig. 5 left).
 
     ``ax``: one axes per model (a single axes for one model); default: a new figure.
-    ``note``: a footnote under the axes (:func:`add_footnote`).
+    ``note``: a footnote under the axes (:func:`add_footnote`). ``decoded``: what is decoded
+    (e.g. ``"named_object, 17 classes"``), in the first panel's y-axis label.
     """
     summary = _table(data, "summary")
     rows = summary[(summary["probe"] == probe)]
@@ -99,7 +101,7 @@ def plot_accuracy_by_layer(
     models = list(models or dict.fromkeys(rows["model"]))
     text_only = set(text_only_models(rows))
     fig, axes = _axes(ax, len(models), 5.0)
-    for ax, model in zip(axes, models, strict=True):
+    for i, (ax, model) in enumerate(zip(axes, models, strict=True)):
         mine = rows[rows["model"] == model]
         acc = mine[mine["metric"] == "accuracy"]
         for condition in _ordered(acc["condition"].unique(), list(CONDITION_STYLE)):
@@ -117,7 +119,7 @@ def plot_accuracy_by_layer(
                 ax.axhline(100 * level.mean(), color="gray", ls=style, lw=1, label=text)
         ax.set_title(f"{model} ({probe} probe{', text only' if model in text_only else ''})")
         ax.set_xlabel("layer (hidden-state index)")
-        ax.set_ylabel("test accuracy (%)")
+        ax.set_ylabel("test accuracy (%)" + (f": {decoded}" if decoded and i == 0 else ""))
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")

@@ -13,6 +13,7 @@ set; no model twice) and writes into ``out``::
                                  of instruction_only, beside the VLAs' (when one was swept)
     tables/best_layers.{md,csv,tex}    argmax of full accuracy and argmax of Delta per model
     tables/linear_vs_mlp.{md,csv,tex}  both probes at the last layer (when the MLP ran)
+    tables/classes.{md,csv,tex}  the label's classes by name: rows, test rows per seed
     causal.png                   with ``causal`` folders (``probe causal``): "decodable vs used"
                                  (causal_2.png, ... for a second folder, ...)
     run.json                     ``kind: "probe report"``, this report's config, inputs (the
@@ -350,11 +351,11 @@ def ceiling_text(tables: SweepResult) -> str:
         return ""
     values = list(record["by_seed"].values())
     seeds = ", ".join(record["by_seed"])
-    value = (_pct(values[0]) if len(set(values)) == 1
-             else f"{_pct(float(np.mean(values)))} (seeds from {_pct(min(values))} to "
-             f"{_pct(max(values))})")
+    value = (f"{_pct(values[0])}%" if len(set(values)) == 1
+             else f"{_pct(float(np.mean(values)))}% (seeds from {_pct(min(values))}% to "
+             f"{_pct(max(values))}%)")
     split = tables.runs[0]["config"].get("split")
-    return (f"Ceiling: image_only can reach at most {value}% under this {split} split (seeds "
+    return (f"Ceiling: image_only can reach at most {value} under this {split} split (seeds "
             f"{seeds}): {record['rule']}.")
 
 
@@ -393,6 +394,10 @@ def _setup_lines(tables: SweepResult, out: Path) -> list[str]:
             f"probes {', '.join(cfg.get('probes', []))}, layers `{cfg.get('layers')}`, "
             f"bootstrap {cfg.get('bootstrap')}, permutations {cfg.get('permutations')}"
         )
+        if run.get("class_names"):
+            names = run["class_names"]
+            lines.append(f"- label `{run['concept']}`: {len(names)} classes "
+                         f"({', '.join(names)})")
         sizes = run.get("split_sizes", {})
         if sizes:
             pairs = ", ".join(f"seed {k}: {v['train']}/{v['test']}" for k, v in sizes.items())
@@ -509,7 +514,41 @@ def _report_tables(
         caption = "Linear vs MLP probe at the last layer (%)."
         out.append(("Linear vs MLP", "linear_vs_mlp", _table(versus[0], caption, note, mixed),
                     versus[1]))
+    counts = class_table(tables)
+    if counts is not None:
+        record = tables.runs[0]
+        caption = (f"The label `{record['concept']}`: {len(record['class_names'])} classes, rows "
+                   "per class in the store and test rows per seed (% of the seed's test rows). "
+                   "Uniform chance is 1/K; a probe that always answers the majority training "
+                   "class scores that class's test share.")
+        out.append(("Classes", "classes", _table(counts[0], caption), counts[1]))
     return out
+
+
+def _decoded(tables: SweepResult) -> str | None:
+    """What the sweeps decode, for the figures: ``"<concept>, K classes"`` (None when the
+    first sweep records no classes)."""
+    record = tables.runs[0] if tables.runs else {}
+    names = record.get("class_names")
+    return f"{record['concept']}, {len(names)} classes" if names else None
+
+
+def class_table(tables: SweepResult) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """``(display, numbers)``: every class of the swept label with its rows and its test rows
+    per seed, from the first sweep's ``run.json``; None when it records no classes."""
+    record = tables.runs[0] if tables.runs else {}
+    if "class_test_counts" not in record:
+        return None
+    names = record["class_names"]
+    numbers = pd.DataFrame({"class": names,
+                            "rows": [record["class_counts"][n] for n in names]})
+    display = numbers.copy()
+    for seed, counts in record["class_test_counts"].items():
+        total = sum(counts.values())
+        numbers[f"test_{seed}"] = [counts[n] for n in names]
+        display[f"test (seed {seed})"] = [f"{counts[n]} ({_pct(counts[n] / total)})"
+                                          for n in names]
+    return display, numbers
 
 
 def write_report(tables: SweepResult, out: Path, config: ReportConfig,
@@ -528,7 +567,8 @@ def write_report(tables: SweepResult, out: Path, config: ReportConfig,
     for p in [probe] + [q for q in tables.probes if q != probe]:
         suffix = "" if p == probe else f"_{p}"
         name = f"accuracy_by_layer{suffix}.png"
-        plot_accuracy_by_layer(tables.summary, p, models, path=out / name, note=mixed)
+        plot_accuracy_by_layer(tables.summary, p, models, path=out / name, note=mixed,
+                               decoded=_decoded(tables))
         figures.append((name, f"Fig. 5 left: accuracy by layer ({p})"))
         if not tables.delta[tables.delta["probe"] == p].empty:
             name = f"delta_by_layer{suffix}.png"

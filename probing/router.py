@@ -1,4 +1,5 @@
-"""The probe as a router: which affordance an (image, instruction) needs, read at one layer.
+"""The probe as a router: which class of its concept set (the affordance, on the paper's set) an
+(image, instruction) needs, read at one layer.
 
 :func:`fit_router` fits one of the toolkit's probes (:mod:`probing.probes`, the sweep's settings
 and standardisation) on the ``full`` states of one layer of a store, on the seed's phrase-split
@@ -7,7 +8,7 @@ folder (``probe router``; ``docs/probing.md``, "Router"). ``--layer best`` choos
 validation phrasings carved from the training phrasings (:mod:`probing.layer_choice`), so the
 test phrasings it is scored on played no part in the choice:
 
-``router.json``          the classes (names and taxonomy ids, in probability order), the layer,
+``router.json``          the classes (names and ids, in probability order), the layer,
                          pooling and image transform, the VLA's name, config hash and weights
                          fingerprint (from the store's manifest), the probe and its settings,
                          the phrase-split accuracy and its seed, the split's sizes, the store,
@@ -55,7 +56,7 @@ from affprobe.io import atomic_path, read_json, write_json
 from affprobe.kinds import PROBE_ROUTER
 from affprobe.records import require
 from affprobe.runfolder import folder_kind, mark_folder, output_folder
-from affprobe.taxonomy import ID_TO_AFFORDANCE
+from affprobe.taxonomy import AFFORDANCE_IDS
 from affprobe.weights import load_safetensors
 from probing.config import RouterConfig
 from probing.extract.query import Query, query_states
@@ -67,6 +68,7 @@ from probing.record_checks import SEAL_KEY, check_seal, check_types, seal
 from probing.store import Store, check_record, file_record, memmap_states, open_store
 from probing.transforms import canonical_name
 from probing.vocab import POOLS, PROBES
+from prompts.splits import class_names, label_ids
 
 __all__ = ["ModelMismatchError", "Router", "choose_layer", "fit_router", "load_router",
            "query_states", "save_router"]
@@ -106,7 +108,9 @@ class Router:
     """A fitted router, self-describing.
 
     Attributes:
-        classes: affordance names, in probability order; class_ids: their taxonomy ids (1..7).
+        classes: the class names of the store's label (its concept set), in probability order;
+            class_ids: their ids (an affordance's taxonomy id, 1..7, where every class is one:
+            :attr:`routes_affordances`).
         layer: the ``hidden_states`` index it reads; pooling: ``last`` or ``mean``.
         image_transform: the store's image transform (:mod:`probing.transforms`).
         model, config_hash, weights_fingerprint: the VLA the store came from (its manifest).
@@ -147,16 +151,22 @@ class Router:
         self.weights = {k: np.asarray(v) for k, v in self.weights.items()}
         self._check()
 
+    @property
+    def routes_affordances(self) -> bool:
+        """Whether every class is an affordance of the taxonomy under its id, so the
+        segmentation decoder has a map for the routed class."""
+        return all(AFFORDANCE_IDS.get(n) == i
+                   for n, i in zip(self.classes, self.class_ids, strict=True))
+
     def _check(self) -> None:
         where = f"router {self.path}" if self.path else "router"
         if len(self.classes) != len(self.class_ids) or len(self.classes) < 2:
             raise ValueError(f"{where}: {len(self.classes)} class names for "
                              f"{len(self.class_ids)} ids; expected matching lists of 2 or more")
-        wrong = [(n, i) for n, i in zip(self.classes, self.class_ids, strict=True)
-                 if ID_TO_AFFORDANCE.get(i) != n]
-        if wrong:
-            raise ValueError(f"{where}: class {wrong[0][0]!r} with id {wrong[0][1]} is not an "
-                             f"affordance of the taxonomy ({ID_TO_AFFORDANCE})")
+        if len(set(self.classes)) != len(self.classes) or \
+                len(set(self.class_ids)) != len(self.class_ids):
+            raise ValueError(f"{where}: class names {list(self.classes)} or ids "
+                             f"{list(self.class_ids)} repeat; expected distinct ones")
         if self.probe not in PROBES:
             raise ValueError(f"{where}: unknown probe {self.probe!r}; expected one of "
                              f"{', '.join(PROBES)}")
@@ -227,7 +237,7 @@ class Router:
         return _softmax(self.decision_function(states))
 
     def predict(self, states: Any) -> np.ndarray:
-        """The routed affordance ids ``[N]`` (ties to the first class)."""
+        """The routed class ids ``[N]`` (ties to the first class)."""
         return np.asarray(self.class_ids)[self.decision_function(states).argmax(1)]
 
     def check_model(self, loaded: Any) -> None:
@@ -389,8 +399,8 @@ class _RouterFit:
     entries: dict[str, Any]
     layer: int | None  # None until chosen (``best``)
     num_states: int
-    classes: np.ndarray  # the affordance ids, sorted; label k means classes[k]
-    ids: np.ndarray  # [N] affordance ids
+    classes: np.ndarray  # the label ids, sorted; label k means classes[k]
+    ids: np.ndarray  # [N] label ids
     y: np.ndarray  # [N] labels 0..K-1
     train: np.ndarray  # [1, N] bool
     test: np.ndarray  # [1, N] bool
@@ -440,10 +450,11 @@ def _plan_fit(store: Store, config: RouterConfig) -> _RouterFit:
     if layer is not None and not 0 <= layer < num_states:
         raise ValueError(f"layer {layer} is out of range: store {store.path} has hidden states "
                          f"0..{num_states - 1} (0 = embeddings)")
-    ids = store.index["affordance_id"].to_numpy()
+    ids = label_ids(store.index)
     classes = np.unique(ids)
     y = np.searchsorted(classes, ids)
-    train, test = make_splits(store.index, [config.seed], "phrase", classes)
+    train, test = make_splits(store.index, [config.seed], "phrase", classes,
+                              config.held_out_groups)
     if layer is None:  # fail on a bad validation split before the folder opens
         validation_masks(store.index, train[0], config.validation_phrasings,
                          config.validation_seeds)
@@ -491,7 +502,7 @@ def _fit_probe(fit: _RouterFit, X: np.ndarray) -> Router:
         weights = {"w1": stack.w1, "b1": stack.b1, "w2": stack.w2, "b2": stack.b2}
     entries = fit.entries
     return Router(
-        classes=tuple(ID_TO_AFFORDANCE[int(c)] for c in fit.classes),
+        classes=tuple(class_names(fit.store.index)[int(c)] for c in fit.classes),
         class_ids=tuple(int(c) for c in fit.classes),
         layer=fit.layer,
         pooling=entries["pooling"],

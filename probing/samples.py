@@ -1,7 +1,8 @@
 """Samples (instructions x images), input conditions, and the prompt each condition renders.
 
 A sample pairs an instruction with one image of its object's category: 340 instructions x 4
-images = 1360 samples, in instruction order, then image order. Each condition turns a sample into
+images = 1360 samples, in instruction order, then image order (a concept set's row that gives its
+own image is one sample: :mod:`prompts.concepts`). Each condition turns a sample into
 one model input; inputs shared by several samples (``image_only``: one per image,
 ``instruction_only``: one per instruction) are computed once and their states repeated.
 
@@ -36,7 +37,7 @@ import pandas as pd
 from affprobe.synth import default_image_root
 from affprobe.taxonomy import AFFORDANCES, CATEGORY_AFFORDANCES
 from affprobe.umd import pick_images
-from prompts import load_instructions
+from prompts.concepts import ConceptSet, as_concept_set
 
 #: The paper's input conditions (Sec. 3.2), extracted by default.
 CONDITIONS: tuple[str, ...] = ("full", "instruction_only", "image_only")
@@ -141,8 +142,9 @@ def mismatch_map(categories: Sequence[str]) -> dict[str, str]:
 
     Among all derangements, the one sharing the fewest affordances between a category and the
     category it borrows from (an assignment problem over the taxonomy, ties broken by sorted
-    order). Over the 17 UMD categories no category borrows images that carry one of its own
-    affordances other than grasp, which 14 categories share.
+    order; a category outside the taxonomy shares none). Over the 17 UMD categories no category
+    borrows images that carry one of its own affordances other than grasp, which 14 categories
+    share.
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -153,7 +155,8 @@ def mismatch_map(categories: Sequence[str]) -> dict[str, str]:
         )
     shared = np.array(
         [
-            [len(set(CATEGORY_AFFORDANCES[a]) & set(CATEGORY_AFFORDANCES[b])) for b in ordered]
+            [len(set(CATEGORY_AFFORDANCES.get(a, ())) & set(CATEGORY_AFFORDANCES.get(b, ())))
+             for b in ordered]
             for a in ordered
         ],
         dtype=float,
@@ -166,19 +169,22 @@ def mismatch_map(categories: Sequence[str]) -> dict[str, str]:
 def build_samples(
     instructions: Sequence[Any], images: Mapping[str, Sequence[str | Path]]
 ) -> list[Sample]:
-    """Pair every instruction with every image of its object's category.
+    """Pair every row with its image, or with every image of its object's category.
 
     Args:
-        instructions: objects with ``id``, ``object``, ``affordance``, ``phrasing``, ``text``.
-        images: category -> image paths (e.g. ``affprobe.umd.pick_images(root)``).
+        instructions: concept rows (:class:`prompts.concepts.ConceptItem`: ``id``, ``text``,
+            ``object``, ``image``); an instruction's id may recur only with the same text.
+        images: category -> image paths (e.g. ``affprobe.umd.pick_images(root)``) for the rows
+            without an image of their own.
     """
     if not instructions:
         raise ValueError("no instructions given")
-    ids = [str(ins.id) for ins in instructions]
-    if len(set(ids)) != len(ids):
-        duplicated = sorted({i for i in ids if ids.count(i) > 1})
-        raise ValueError(f"instruction ids are not unique: {duplicated[:5]}")
-    needed = sorted({ins.object for ins in instructions})
+    texts: dict[str, str] = {}
+    clashing = sorted({str(i.id) for i in instructions
+                       if texts.setdefault(str(i.id), i.text) != i.text})
+    if clashing:
+        raise ValueError(f"instruction ids are not unique: {clashing[:5]}")
+    needed = sorted({ins.object for ins in instructions if _own_image(ins) is None})
     missing = [c for c in needed if not images.get(c)]
     if missing:
         raise ValueError(f"no images for categories {missing}; the image set has {sorted(images)}")
@@ -186,12 +192,19 @@ def build_samples(
     swap = mismatch_map(needed) if len(needed) > 1 else {}
     samples: list[Sample] = []
     for ins in instructions:
-        own = paths[ins.object]
+        own = _own_image(ins)
+        if own is not None:
+            samples.append(Sample(len(samples), ins, Path(own), None))
+            continue
         other = paths.get(swap.get(ins.object, ""), [])
-        for k, image in enumerate(own):
+        for k, image in enumerate(paths[ins.object]):
             mismatched = other[k % len(other)] if other else None
             samples.append(Sample(len(samples), ins, image, mismatched))
     return samples
+
+
+def _own_image(instruction: Any) -> str | None:
+    return getattr(instruction, "image", None)
 
 
 def input_key(sample: Sample, condition: str) -> InputKey:
@@ -203,7 +216,8 @@ def input_key(sample: Sample, condition: str) -> InputKey:
         return InputKey(str(sample.image), "")
     if condition == "mismatched":
         if sample.mismatched_image is None:
-            raise ValueError("the mismatched condition needs images of at least 2 categories")
+            raise ValueError("the mismatched condition needs images of at least 2 categories, "
+                             "and rows that name an object rather than an image")
         return InputKey(str(sample.mismatched_image), str(sample.instruction.id))
     return InputKey(str(sample.image), str(sample.instruction.id))
 
@@ -224,22 +238,29 @@ def ordered_conditions(conditions: Sequence[str]) -> list[str]:
     return [c for c in CONDITIONS + OPTIONAL_CONDITIONS if c in set(conditions)]
 
 
-def index_frame(samples: Sequence[Sample]) -> pd.DataFrame:
-    """The store's ``index.csv``: one row per sample, absolute image paths."""
-    rows = [
-        {
-            "sample_id": s.sample_id,
-            "instruction_id": str(s.instruction.id),
-            "phrasing": s.instruction.phrasing,
-            "object": s.instruction.object,
-            "affordance": s.instruction.affordance,
-            "affordance_id": int(s.instruction.affordance_id),
-            "image_path": str(s.image),
-            "instruction": s.instruction.text,
-            "mismatched_image_path": "" if s.mismatched_image is None else str(s.mismatched_image),
-        }
-        for s in samples
-    ]
+def index_frame(samples: Sequence[Sample], concept: str = "affordance") -> pd.DataFrame:
+    """The store's ``index.csv``: one row per sample, absolute image paths.
+
+    Columns: ``sample_id``, ``instruction_id``, the rows' kept columns (``phrasing`` on the
+    paper's set), ``object``, the label ``<concept>`` and its id ``<concept>_id``,
+    ``image_path``, ``instruction``, ``group`` when the set has groups, and
+    ``mismatched_image_path``: on the paper's set exactly :data:`probing.store.INDEX_COLUMNS`.
+    """
+    items = [s.instruction for s in samples]
+    class_ids = ConceptSet(concept, tuple(items)).class_ids
+    groups = any(item.group is not None for item in items)
+    rows = []
+    for s in samples:
+        item = s.instruction
+        row = {"sample_id": s.sample_id, "instruction_id": str(item.id), **dict(item.extras),
+               "object": item.object, concept: item.label,
+               f"{concept}_id": int(class_ids[item.label]), "image_path": str(s.image),
+               "instruction": item.text}
+        if groups:
+            row["group"] = item.group_key
+        row["mismatched_image_path"] = ("" if s.mismatched_image is None
+                                        else str(s.mismatched_image))
+        rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -248,14 +269,16 @@ class SampleProtocol:
     """The sample protocol of one extraction: instructions x images, under ``conditions``.
 
     Attributes:
-        instructions: the instructions, in order.
-        samples: every instruction with every image of its category (:func:`build_samples`).
+        instructions: the concept set's rows, in order.
+        samples: every row with its image or every image of its category (:func:`build_samples`).
         conditions: validated, in canonical order (:func:`ordered_conditions`).
+        concepts: the concept set (its name is the index's label column).
     """
 
     instructions: list[Any]
     samples: list[Sample]
     conditions: list[str]
+    concepts: ConceptSet
 
     @property
     def image_paths(self) -> list[Path]:
@@ -271,11 +294,6 @@ class SampleProtocol:
     def inputs(self, conditions: Sequence[str] | None = None) -> list[InputKey]:
         """The distinct model inputs of ``conditions`` (default: all of the protocol's)."""
         return unique_inputs(self.samples, self.conditions if conditions is None else conditions)
-
-
-def default_instructions() -> list[Any]:
-    """The packaged 340-instruction prompt set."""
-    return load_instructions()
 
 
 def pick_image_set(
@@ -297,14 +315,15 @@ def pick_image_set(
 
 
 def build_protocol(
-    instructions: Sequence[Any] | None,
+    instructions: ConceptSet | Sequence[Any] | None,
     images: Mapping[str, Sequence[str | Path]],
     conditions: Sequence[str],
 ) -> SampleProtocol:
-    """The protocol of ``instructions`` (None: the packaged set) x ``images``, under
-    ``conditions``."""
+    """The protocol of a concept set (or instructions of the prompt set; None: the paper's set,
+    :func:`prompts.concepts.as_concept_set`) x ``images``, under ``conditions``."""
     ordered = ordered_conditions(conditions)
     if not ordered:
         raise ValueError("no conditions given")
-    chosen = list(default_instructions() if instructions is None else instructions)
-    return SampleProtocol(chosen, build_samples(chosen, images), ordered)
+    concepts = as_concept_set(instructions)
+    chosen = list(concepts.items)
+    return SampleProtocol(chosen, build_samples(chosen, images), ordered, concepts)

@@ -26,6 +26,8 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from prompts.splits import label_ids
+
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (``ddof=1``; 0 for a single value)."""
@@ -57,8 +59,8 @@ def majority_chance(y_train: np.ndarray, y_test: np.ndarray) -> float:
 
 
 CEILING_RULE = (
-    "the image alone cannot tell apart one object's affordances, so at best each image gets "
-    "its most frequent affordance among its test rows"
+    "the image alone cannot tell apart the labels of one image's instructions, so at best each "
+    "image gets its most frequent label among its test rows"
 )
 
 
@@ -67,7 +69,7 @@ def image_only_ceiling(index: pd.DataFrame, test: np.ndarray) -> float:
     ``[N]`` test mask over the rows of the sample ``index``).
 
     An image_only input is the image alone, so every test row of one image gets the same
-    prediction: at best that image's most frequent test affordance. Under the phrase split the
+    prediction: at best that image's most frequent test label. Under the phrase split the
     images of a category carry the same test rows, so this is, per category, the majority
     affordance's test rows; on the paper's set every pair has 12 test rows (3 phrasings x 4
     images), so the 17 categories give exactly 17 x 12 / 408 = 0.5.
@@ -75,8 +77,9 @@ def image_only_ceiling(index: pd.DataFrame, test: np.ndarray) -> float:
     test = np.asarray(test, dtype=bool)
     if not test.any():
         raise ValueError("the split has no test rows")
-    rows = index.loc[test, ["image_path", "affordance_id"]]
-    counts = rows.groupby(["image_path", "affordance_id"]).size()
+    rows = pd.DataFrame({"image_path": index["image_path"].to_numpy(),
+                         "label": label_ids(index)})[test]
+    counts = rows.groupby(["image_path", "label"]).size()
     return float(counts.groupby(level=0).max().sum() / len(rows))
 
 

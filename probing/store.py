@@ -9,7 +9,8 @@ package.
 ``probe extract`` writes stores without holding a condition's tensor in memory: chunk files are
 memory-mapped (:func:`memmap_states`) and streamed into the final files (:func:`write_states`),
 whose size and SHA-256 are computed while they are written and recorded in the manifest
-(``files``). :meth:`Store.verify` checks them before a sweep reads the states. The manifest
+(``files``). :meth:`Store.read_states` checks a states file in the pass that reads it (how the
+sweep reads), :meth:`Store.verify` checks files in a pass of their own. The manifest
 carries its own digest (``record_sha256``, :mod:`probing.record_checks`) and is checked as a whole
 when the store opens (:func:`check_manifest`): the JSON type of every entry, the seal, a
 ``files`` entry for exactly the index and each condition's file, and the folder's states files
@@ -30,6 +31,7 @@ import json
 import os
 import struct
 from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +44,7 @@ from affprobe.io import atomic_path, read_json, write_json
 from probing.record_checks import SEAL_KEY, check_seal, check_types, seal
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition
 from probing.vocab import missing_input
+from prompts.splits import is_paper_index, label_ids
 
 INDEX_COLUMNS: tuple[str, ...] = (
     "sample_id",
@@ -55,6 +58,10 @@ INDEX_COLUMNS: tuple[str, ...] = (
 )
 #: Index columns written by ``probe extract`` beyond the required ones.
 OPTIONAL_INDEX_COLUMNS: tuple[str, ...] = ("mismatched_image_path",)
+#: The columns every index has; a concept set's index (:mod:`prompts.concepts`) has them, its
+#: label ``<name>`` and ``<name>_id``, and its kept columns, in the order ``probe extract`` wrote.
+CORE_INDEX_COLUMNS: tuple[str, ...] = ("sample_id", "instruction_id", "object", "image_path",
+                                       "instruction")
 #: Manifest keys naming the sample set: stores swept (or reported) together must agree on them.
 SAMPLE_SET_KEYS: tuple[str, ...] = ("prompt_set_hash", "image_set_hash")
 STATES_KEY = "states"
@@ -248,6 +255,16 @@ class Store:
         """The ``[N, L+1, d]`` states of one condition, as stored (float32 or float16)."""
         return np.array(memmap_states(self.states_file(condition)))
 
+    def read_states(self, condition: str) -> np.ndarray:
+        """:meth:`states`, checked as it is read: one pass over the file hashes its bytes and
+        refuses it (``CorruptFileError`` naming it) unless they have the size and SHA-256 the
+        manifest records, what :meth:`verify` checks in a pass of its own (only the structure,
+        for a store whose manifest records none)."""
+        file = self.states_file(condition)
+        records = self.manifest.get(FILES_KEY)
+        record = None if records is None else records[file.name]
+        return read_states(file, record, self.path / MANIFEST_FILE)
+
     def describe(self) -> str:
         """One line: the folder, its conditions, ``samples x layers x width``, the dtype, the
         pooling and the model (what ``probe extract`` prints)."""
@@ -296,10 +313,34 @@ def open_store(path: str | os.PathLike[str]) -> Store:
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
         raise CorruptFileError(f"{index_file}: not a readable CSV file ({err}); "
                                f"{_REEXTRACT}") from None
-    missing = [c for c in INDEX_COLUMNS if c not in index.columns]
-    if missing:
-        raise ValueError(f"{index_file}: missing columns {missing}; expected {list(INDEX_COLUMNS)}")
+    check_index_columns(index, index_file)
     return Store(path=path, manifest=manifest, index=index)
+
+
+def check_index_columns(index: pd.DataFrame, where: str | os.PathLike[str]) -> None:
+    """Refuse an index without the columns every index has or without one label (``X`` and
+    ``X_id``, :func:`prompts.splits.label_column`), naming ``where``."""
+    missing = [c for c in CORE_INDEX_COLUMNS if c not in index.columns]
+    if missing:
+        raise ValueError(f"{where}: missing columns {missing}; expected {list(INDEX_COLUMNS)} "
+                         "(or a concept set's: the label X and X_id in place of affordance, "
+                         "affordance_id and phrasing)")
+    try:
+        label_ids(index)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+
+
+def index_columns(index: pd.DataFrame) -> list[str]:
+    """The columns ``index.csv`` keeps: on the paper's layout :data:`INDEX_COLUMNS` and the
+    optional ones present; a concept set's index whole, in its order."""
+    if is_paper_index(index):
+        missing = [c for c in INDEX_COLUMNS if c not in index.columns]
+        if missing:
+            raise ValueError(f"index is missing columns {missing}")
+        return list(INDEX_COLUMNS) + [c for c in OPTIONAL_INDEX_COLUMNS if c in index.columns]
+    check_index_columns(index, "index")
+    return list(index.columns)
 
 
 def save_store(
@@ -326,7 +367,7 @@ def save_store(
     for condition, array in states.items():
         name = f"{condition}.safetensors"
         files[name] = write_states(path / name, [array], array.shape, array.dtype)
-    files[INDEX_FILE] = write_index(path / INDEX_FILE, index.loc[:, list(INDEX_COLUMNS)])
+    files[INDEX_FILE] = write_index(path / INDEX_FILE, index.loc[:, index_columns(index)])
     full_manifest = {"conditions": list(states), **dict(manifest), FILES_KEY: files}
     write_json(path / MANIFEST_FILE, seal_manifest(full_manifest))
     return open_store(path)
@@ -414,6 +455,41 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
     return dict(header.get("__metadata__", {}))
 
 
+#: Bytes per read of :func:`read_states`: hashed while still in cache.
+_READ_BLOCK = 8 << 20
+
+
+def read_states(path: str | os.PathLike[str], record: Mapping[str, Any] | None = None,
+                recorded_in: Path | None = None) -> np.ndarray:
+    """The ``states`` tensor of a safetensors file read into memory (its header checked as by
+    :func:`memmap_states`). With ``record`` (the file's manifest entry, ``{"bytes", "sha256"}``,
+    from ``recorded_in``) every byte is hashed as it is read, in the same pass, and the file is
+    refused (``CorruptFileError`` naming it) unless it matches: no states of a damaged file
+    reach the caller. A second thread hashes each block while the next one is read (both
+    release the GIL)."""
+    path = Path(path)
+    layout = memmap_states(path)  # the header's checks; maps, reads no data
+    states, offset = np.empty(layout.shape, layout.dtype), layout.offset
+    del layout
+    digest = Digest()
+    data = memoryview(states.reshape(-1).view(np.uint8))
+    with open(path, "rb") as fh, ThreadPoolExecutor(1) as hasher:
+        digest.update(fh.read(offset))
+        hashed = hasher.submit(lambda: None)
+        for lo in range(0, len(data), _READ_BLOCK):
+            block = data[lo : lo + _READ_BLOCK]
+            if fh.readinto(block) != len(block):
+                raise CorruptFileError(f"{path}: shorter than its header describes (changed "
+                                       f"while read?); {_fix(path.name)}")
+            hashed.result()  # the blocks are hashed in order
+            hashed = hasher.submit(digest.update, block)
+        hashed.result()
+        digest.update(fh.read())
+    if record is not None:
+        check_record(path, digest.record(), record, recorded_in or path.parent, _fix(path.name))
+    return states
+
+
 def memmap_states(path: str | os.PathLike[str], mode: str = "r") -> np.ndarray:
     """The ``states`` tensor of a safetensors file as a memory map (no copy): read-only, or
     with ``mode="c"`` copy-on-write (writable in memory, the file never changes)."""
@@ -441,13 +517,10 @@ def memmap_states(path: str | os.PathLike[str], mode: str = "r") -> np.ndarray:
 
 
 def write_index(path: str | os.PathLike[str], index: pd.DataFrame) -> dict[str, Any]:
-    """Write ``index.csv`` atomically: the required columns, then any optional ones present.
-    Returns its manifest entry (``{"bytes", "sha256"}``)."""
-    columns = list(INDEX_COLUMNS) + [c for c in OPTIONAL_INDEX_COLUMNS if c in index.columns]
-    missing = [c for c in INDEX_COLUMNS if c not in index.columns]
-    if missing:
-        raise ValueError(f"index is missing columns {missing}")
-    data = index.loc[:, columns].to_csv(index=False, lineterminator="\n").encode("utf-8")
+    """Write ``index.csv`` atomically, the columns :func:`index_columns` keeps. Returns its
+    manifest entry (``{"bytes", "sha256"}``)."""
+    frame = index.loc[:, index_columns(index)]
+    data = frame.to_csv(index=False, lineterminator="\n").encode("utf-8")
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return data_record(data)

@@ -1,10 +1,15 @@
-"""Train/test splits of the probing samples (Sec. 3.2).
+"""Train/test splits of the probing samples (Sec. 3.2), for the paper's set and any concept set.
 
-``phrase`` (the paper's protocol): for each of the 34 pairs, 3 of its 10 phrasings are held out,
-chosen by the seed, so every test instruction string is unseen in training (238 / 102
-instructions; with 4 images each 952 / 408 samples). ``instance`` (the leaking alternative the
-paper warns about): 1 of each category's images is held out instead, so every test instruction
-string also occurs in training, paired with another image; text-only accuracy is inflated.
+``phrase`` (the paper's protocol): for each (object, label) cell, ``held_out`` of its groups are
+held out, chosen by the seed, so every test instruction is unseen in training. A group is a row's
+``group`` (near-paraphrases, one template over several objects) or else its instruction. On the
+paper's set (index without a ``group`` column, label ``affordance`` with ``phrasing``) the groups
+are the 10 phrasings of each of the 34 pairs, drawn in taxonomy order: 3 of 10 held out, 238 / 102
+instructions, with 4 images each 952 / 408 samples. ``column:NAME`` holds out whole values of
+another index column (a scene, an object): 30% of its sorted distinct values, at least one.
+``instance`` (the leaking alternative the paper warns about): 1 of each object category's images
+is held out instead, so every test instruction string also occurs in training, paired with another
+image; text-only accuracy is inflated.
 
 Example:
     >>> from prompts import load_instructions
@@ -19,21 +24,22 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Hashable
+
 import numpy as np
 import pandas as pd
 
-from affprobe.taxonomy import AFFORDANCES, CATEGORIES, PAIRS
+from affprobe.taxonomy import PAIRS
 
 SPLIT_KINDS: tuple[str, ...] = ("phrase", "instance")
+#: Groups the phrase split holds out of each (object, label) cell: the paper's 3 of 10.
+HELD_OUT_GROUPS = 3
+#: The share of a column's values ``column:NAME`` holds out (at least one).
+COLUMN_SHARE = 0.3
 N_PHRASINGS = 10
 #: Columns :func:`split_samples` reads from the sample index.
-REQUIRED_COLUMNS: tuple[str, ...] = (
-    "instruction_id",
-    "object",
-    "affordance",
-    "phrasing",
-    "image_path",
-)
+REQUIRED_COLUMNS: tuple[str, ...] = ("instruction_id", "object", "image_path")
+_NOT_LABELS = ("sample_id", "instruction_id")
 
 
 def held_out_phrasings(seed: int, n_test: int = 3) -> dict[tuple[str, str], tuple[int, ...]]:
@@ -51,19 +57,106 @@ def held_out_phrasings(seed: int, n_test: int = 3) -> dict[tuple[str, str], tupl
     }
 
 
+def label_column(index: pd.DataFrame) -> str:
+    """The index's label column: the ``X`` beside an ``X_id`` column (the concept set's name;
+    ``affordance`` on the paper's set), or ``affordance`` in an index with only one of
+    ``affordance`` and ``affordance_id``."""
+    found = [c.removesuffix("_id") for c in index.columns
+             if c.endswith("_id") and c not in _NOT_LABELS and c.removesuffix("_id") in index]
+    if len(found) == 1:
+        return found[0]
+    if not found and {"affordance", "affordance_id"} & set(index.columns):
+        return "affordance"
+    raise ValueError(f"the sample index has {'labels ' + ', '.join(found) if found else 'no label'}"
+                     "; expected one column X with its ids in X_id (e.g. affordance, "
+                     "affordance_id)")
+
+
+def label_ids(index: pd.DataFrame) -> np.ndarray:
+    """The label id of every row (the ``X_id`` column of :func:`label_column`)."""
+    column = f"{label_column(index)}_id"
+    if column not in index.columns:
+        raise ValueError(f"the sample index has no column {column!r} (the label's ids)")
+    return index[column].to_numpy()
+
+
+def class_names(index: pd.DataFrame) -> dict[int, str]:
+    """Label id -> label name, in id order, as the index pairs them."""
+    names = index[label_column(index)].astype(str).to_numpy()
+    ids = label_ids(index)
+    pairs = dict(sorted({(int(i), n) for i, n in zip(ids, names, strict=True)}))
+    if len(pairs) != len(set(ids.tolist())) or len(set(pairs.values())) != len(pairs):
+        raise ValueError(f"the sample index pairs label names and ids inconsistently "
+                         f"({label_column(index)}, {label_column(index)}_id)")
+    return pairs
+
+
+def is_paper_index(index: pd.DataFrame) -> bool:
+    """The paper's set: label ``affordance`` with ``phrasing`` and no ``group`` column (its phrase
+    split draws over the taxonomy's 34 pairs, :func:`held_out_phrasings`)."""
+    return ("group" not in index.columns and "phrasing" in index.columns
+            and label_column(index) == "affordance")
+
+
+def row_units(index: pd.DataFrame) -> tuple[list[tuple[str, str]], list[Hashable]]:
+    """Each row's (object, label) cell and its group: the ``group`` column, else the
+    instruction (on the paper's set, its phrasing index within the pair)."""
+    _check_columns(index)
+    cells = list(zip(index["object"].fillna("").astype(str),
+                     index[label_column(index)].astype(str), strict=True))
+    if is_paper_index(index):
+        groups: list[Hashable] = [int(k) for k in index["phrasing"]]
+    elif "group" in index.columns:
+        groups = index["group"].astype(str).tolist()
+    else:
+        groups = index["instruction_id"].astype(str).tolist()
+    return cells, groups
+
+
+def cell_groups(index: pd.DataFrame) -> dict[tuple[str, str], list[Hashable]]:
+    """Every cell's groups in draw order: on the paper's set the 34 taxonomy pairs x phrasings
+    0..9; otherwise the cells and their groups in order of first appearance."""
+    if is_paper_index(index):
+        return {pair: list(range(N_PHRASINGS)) for pair in PAIRS}
+    out: dict[tuple[str, str], dict[Hashable, None]] = {}
+    for cell, group in zip(*row_units(index), strict=True):
+        out.setdefault(cell, {})[group] = None
+    return {cell: list(groups) for cell, groups in out.items()}
+
+
+def held_out_groups(index: pd.DataFrame, seed: int, n_test: int = HELD_OUT_GROUPS
+                    ) -> dict[tuple[str, str], set[Hashable]]:
+    """For every cell, the groups the phrase split holds out under ``seed``: ``n_test`` drawn
+    with ``numpy.random.default_rng(seed)`` per cell, cells in :func:`cell_groups` order (on the
+    paper's set exactly :func:`held_out_phrasings`)."""
+    rng = np.random.default_rng(seed)
+    held = {}
+    for cell, groups in cell_groups(index).items():
+        if len(groups) <= n_test:
+            obj, label = cell
+            raise ValueError(
+                f"label {label!r}{f' with object {obj!r}' if obj else ''} has {len(groups)} "
+                f"group(s); the phrase split holds out {n_test} of each (object, label) and "
+                f"needs at least {n_test + 1}"
+            )
+        chosen = rng.choice(len(groups), size=n_test, replace=False)
+        held[cell] = {groups[int(k)] for k in chosen}
+    return held
+
+
 def held_out_images(index: pd.DataFrame, seed: int, n_test: int = 1) -> dict[str, tuple[str, ...]]:
     """For every category in ``index``, the image paths held out by the ``instance`` split.
 
     Each category's distinct ``image_path`` values are sorted, and ``n_test`` of them drawn with
-    ``numpy.random.default_rng(seed)``, categories in :data:`affprobe.taxonomy.CATEGORIES` order.
+    ``numpy.random.default_rng(seed)``, categories in sorted order (the taxonomy's on the paper's
+    set).
     """
     _check_columns(index)
     rng = np.random.default_rng(seed)
     held: dict[str, tuple[str, ...]] = {}
-    for category in CATEGORIES:
-        paths = sorted(set(index.loc[index["object"] == category, "image_path"].astype(str)))
-        if not paths:
-            continue
+    objects = index["object"].fillna("").astype(str)
+    for category in sorted(set(objects)):
+        paths = sorted(set(index.loc[objects == category, "image_path"].astype(str)))
         if len(paths) <= n_test:
             raise ValueError(
                 f"category {category!r} has {len(paths)} image(s); the instance split holds out "
@@ -74,55 +167,84 @@ def held_out_images(index: pd.DataFrame, seed: int, n_test: int = 1) -> dict[str
     return held
 
 
+def held_out_values(index: pd.DataFrame, column: str, seed: int) -> set[str]:
+    """The values of ``column`` a ``column:NAME`` split holds out under ``seed``: 30% of its
+    sorted distinct values (at least one), drawn with ``numpy.random.default_rng(seed)``."""
+    if column not in index.columns:
+        raise ValueError(f"--split column:{column}: the sample index has no column {column!r} "
+                         f"(columns: {', '.join(index.columns)})")
+    values = sorted(set(index[column].fillna("").astype(str)))
+    if len(values) < 2:
+        raise ValueError(f"--split column:{column}: the column has {len(values)} value(s); "
+                         "holding one out needs at least 2")
+    n_test = min(len(values) - 1, max(1, round(COLUMN_SHARE * len(values))))
+    chosen = np.random.default_rng(seed).choice(len(values), size=n_test, replace=False)
+    return {values[int(k)] for k in chosen}
+
+
+def check_split_kind(kind: str) -> str:
+    """``kind`` if it is ``phrase``, ``instance`` or ``column:NAME``; else a clear error."""
+    if kind in ("phrase", "instance") or (kind.startswith("column:") and len(kind) > 7):
+        return kind
+    raise ValueError(f"unknown split {kind!r}; expected phrase, instance or column:NAME")
+
+
 def _check_columns(index: pd.DataFrame) -> None:
     missing = [c for c in REQUIRED_COLUMNS if c not in index.columns]
     if missing:
         raise ValueError(
             f"sample index lacks column(s) {', '.join(missing)}; "
-            f"needs {', '.join(REQUIRED_COLUMNS)}"
+            f"needs {', '.join(REQUIRED_COLUMNS)} and a label"
         )
 
 
 def split_samples(
-    index: pd.DataFrame, seed: int, kind: str = "phrase"
+    index: pd.DataFrame, seed: int, kind: str = "phrase", held_out: int = HELD_OUT_GROUPS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boolean ``(train, test)`` masks over the rows of a sample index.
 
     Args:
-        index: one row per sample, with at least :data:`REQUIRED_COLUMNS`.
-        seed: chooses the held-out phrasings (``phrase``) or images (``instance``).
-        kind: one of :data:`SPLIT_KINDS`.
+        index: one row per sample, with at least :data:`REQUIRED_COLUMNS` and a label
+            (:func:`label_column`).
+        seed: chooses the held-out groups (``phrase``), images (``instance``) or values
+            (``column:NAME``).
+        kind: ``phrase``, ``instance`` or ``column:NAME``.
+        held_out: the groups ``phrase`` holds out of each (object, label) cell.
 
     Raises:
-        ValueError: unknown ``kind``, missing columns, a pair outside the taxonomy, or a split
-            that leaves an affordance present in ``index`` without training samples.
+        ValueError: unknown ``kind``, missing columns, a pair of the paper's set outside the
+            taxonomy, a cell with too few groups, or a split that leaves a label present in
+            ``index`` without training samples.
     """
-    if kind not in SPLIT_KINDS:
-        raise ValueError(f"unknown split kind {kind!r}; expected one of {', '.join(SPLIT_KINDS)}")
+    check_split_kind(kind)
     _check_columns(index)
-    objects = index["object"].astype(str).tolist()
-    affordances = index["affordance"].astype(str).to_numpy()
+    label = label_column(index)
+    labels = index[label].astype(str).to_numpy()
     if kind == "phrase":
-        held = held_out_phrasings(seed)
-        pairs = list(zip(objects, affordances.tolist(), strict=True))
-        unknown = sorted(set(pairs) - set(held))
+        cells, groups = row_units(index)
+        held = held_out_groups(index, seed, held_out)
+        unknown = sorted(set(cells) - set(held))
         if unknown:
             raise ValueError(f"sample index has pair(s) outside the taxonomy: {unknown}")
-        phrasings = index["phrasing"].astype(int).tolist()
-        test = np.array([k in held[p] for p, k in zip(pairs, phrasings, strict=True)], dtype=bool)
-    else:
+        test = np.array([g in held[c] for c, g in zip(cells, groups, strict=True)], dtype=bool)
+    elif kind == "instance":
         held_images = held_out_images(index, seed)
+        objects = index["object"].fillna("").astype(str).tolist()
         paths = index["image_path"].astype(str).tolist()
         test = np.array(
             [path in held_images.get(obj, ()) for obj, path in zip(objects, paths, strict=True)],
             dtype=bool,
         )
+    else:
+        column = kind.removeprefix("column:")
+        values = held_out_values(index, column, seed)
+        test = index[column].fillna("").astype(str).isin(values).to_numpy()
     train = ~test
-    for affordance in AFFORDANCES:
-        present = affordances == affordance
-        if present.any() and not train[present].any():
+    for name in dict.fromkeys(labels):
+        present = labels == name
+        if not train[present].any():
             raise ValueError(
-                f"the {kind!r} split (seed {seed}) leaves affordance {affordance!r} without "
+                f"the {kind!r} split (seed {seed}) leaves {label} {name!r} without "
                 f"training samples"
             )
     return train, test

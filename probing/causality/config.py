@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from affprobe.config import check_numbers, device_option, dtype_option, nested, option
 from affprobe.device import check_device, check_dtype
-from probing.config import LAYER_SPEC_HELP, check_layer_spec
+from probing.config import LAYER_SPEC_HELP, check_layer_spec, held_out_option
 from probing.flags import MODEL_METAVAR
 from probing.probes.settings import LinearSettings
 
@@ -55,7 +55,7 @@ class CausalConfig:
             rows, the readouts taken on its test rows).
         controls: random-subspace erasures of the eraser's rank per (layer, seed).
         vocab: the next-token distribution read (:data:`VOCABS`).
-        router: a router folder (``probe router``) whose routed affordance is read too.
+        router: a router folder (``probe router``) whose routed class is read too.
         refit: also refit the probes on the erased run's states (amnesic probing).
         constrain_trace: concept-erasure's ``constrain_cov_trace`` (mixes the LEACE projection
             with an orthogonal one where it would increase the states' variance; the
@@ -89,6 +89,7 @@ class CausalConfig:
         (41, 42, 43), metavar="LIST", interval="[0, inf)",
         help="one phrase split per seed, the sweep's: erasers fitted on its training rows, "
         "readouts on its test rows")
+    held_out_groups: int = held_out_option()
     controls: int = option(10, metavar="N", interval="[1, inf)",
                            help="random-subspace erasures of the same rank per layer and seed")
     vocab: str = option(

@@ -171,7 +171,7 @@ def _span(values: pd.Series, layers: Sequence[int], spec: str = ".3f") -> str:
 
 
 def _sentence(model: str, layers: list[int], decodable: bool, used: bool,
-              stats: dict[str, pd.Series]) -> str:
+              stats: dict[str, pd.Series], concept: str) -> str:
     if len(layers) == 1:
         where = f"layer {layers[0]}"
     elif layers == list(range(layers[0], layers[-1] + 1)):
@@ -180,8 +180,8 @@ def _sentence(model: str, layers: list[int], decodable: bool, used: bool,
         where = f"layers {', '.join(map(str, layers))}"
     probe = (f"probe accuracy {_span(stats['accuracy'], layers)}, chance "
              f"{_span(stats['chance'], layers)}")
-    known = ("the affordance is linearly decodable" if decodable else
-             "the affordance is not linearly decodable beyond the majority class")
+    known = (f"the {concept} is linearly decodable" if decodable else
+             f"the {concept} is not linearly decodable beyond the majority class")
     effect = "more" if used else "no more"
     numbers = (f"KL {_span(stats['kl'], layers, '.3g')}; control mean "
                f"{_span(stats['control'], layers, '.3g')}, 95% upper bound "
@@ -195,11 +195,11 @@ def _sentence(model: str, layers: list[int], decodable: bool, used: bool,
             f"({numbers}): {verdict}.")
 
 
-def verdicts(table: pd.DataFrame) -> list[str]:
+def verdicts(table: pd.DataFrame, concept: str = "affordance") -> list[str]:
     """One plain sentence per model and range of intervened layers with the same verdict: is the
-    affordance decodable there (the store's probe beats the majority class), and does erasing
-    it change the model's next-token distribution more than erasing random subspaces of the
-    same rank (its mean KL above the control's 97.5th percentile)?"""
+    label (``concept``: the store's) decodable there (the store's probe beats the majority
+    class), and does erasing it change the model's next-token distribution more than erasing
+    random subspaces of the same rank (its mean KL above the control's 97.5th percentile)?"""
     sentences = []
     for model, rows in table.groupby("model", sort=False):
         used = _used(rows)
@@ -212,7 +212,7 @@ def verdicts(table: pd.DataFrame) -> list[str]:
                  "high": _mean(rows, "leace", "kl", "control_high")}
         flags = [(bool(decodable[layer]), bool(used[layer])) for layer in layers]
         for run, (known, flag) in _ranges(layers, flags):
-            sentences.append(_sentence(str(model), run, known, flag, stats))
+            sentences.append(_sentence(str(model), run, known, flag, stats, concept))
     return sentences
 
 
@@ -314,6 +314,11 @@ def _shown(path: str, root: Path | None) -> str:
     return str(resolved.relative_to(base)) if resolved.is_relative_to(base) else path
 
 
+def _concept(record: dict[str, Any]) -> str:
+    """The label a run erased, from its record (the store's concept; the paper's affordance)."""
+    return str(record.get("concept", "affordance")).replace("_", " ")
+
+
 def _setup(record: dict[str, Any], root: Path | None = None) -> str:
     config = record.get("config", {})
     vocab = record.get("vocab", {})
@@ -321,8 +326,8 @@ def _setup(record: dict[str, Any], root: Path | None = None) -> str:
     lines = [
         f"Model {record.get('model', {}).get('name', '?')} on the `{config.get('condition')}` "
         f"condition of the store {store}; the eraser of the "
-        f"affordance (LEACE, concept-erasure, shrinkage on) is fitted on each seed's phrase-split "
-        f"training rows at the layer and applied inside the forward pass at "
+        f"{_concept(record)} (LEACE, concept-erasure, shrinkage on) is fitted on each seed's "
+        f"phrase-split training rows at the layer and applied inside the forward pass at "
         f"{'the last prompt token' if config.get('positions') == 'last' else 'every prompt token'}"
         f"; readouts on the test phrasings; seeds {', '.join(map(str, config.get('seeds', [])))};"
         f" control: {config.get('controls')} random-subspace erasures of the same rank per layer "
@@ -351,11 +356,11 @@ def report_section(folder: str | os.PathLike[str], figure: str = FIGURE_FILE,
         f"![decodable vs used]({figure})",
         *([f"> {note}"] if note else []),
         _setup(record, None if root is None else Path(root)),
-        *[f"- {sentence}" for sentence in verdicts(table)],
+        *[f"- {sentence}" for sentence in verdicts(table, _concept(record))],
         layer_table(table),
         "A large effect says the model's next-token distribution depends on the linear "
-        "affordance information at that layer beyond what removing any subspace of that size "
-        "does; a null effect says the erased direction is not needed by the readout measured "
+        f"{_concept(record)} information at that layer beyond what removing any subspace of that "
+        "size does; a null effect says the erased direction is not needed by the readout measured "
         "(it may be redundant, or read elsewhere). The readouts cover the VLM's next-token head "
         "and the probes; they do not cover an action expert reading the whole sequence, "
         "non-linear information, or positions other than those erased.",

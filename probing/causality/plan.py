@@ -25,6 +25,7 @@ from probing.config import parse_layers
 from probing.layer_sweep import make_splits
 from probing.samples import InputKey
 from probing.store import Store, memmap_states, open_store
+from prompts.splits import label_column, label_ids
 
 
 @dataclass
@@ -36,7 +37,7 @@ class Plan:
     store: Store
     layers: list[int]
     num_states: int
-    classes: np.ndarray  # affordance ids, sorted; label k means classes[k]
+    classes: np.ndarray  # label ids, sorted; label k means classes[k]
     y: np.ndarray  # [N]
     train: np.ndarray  # [S, N]
     test: np.ndarray  # [S, N]
@@ -89,12 +90,13 @@ def plan_run(config: CausalConfig) -> Plan:
     _check_store(store, config)
     num_states = int(memmap_states(store.states_file(config.condition)).shape[1])
     layers = parse_layers(config.layers, num_states, f"store {store.path}")
-    ids = store.index["affordance_id"].to_numpy()
+    ids = label_ids(store.index)
     classes = np.unique(ids)
     if len(classes) < 2:
-        raise ValueError(f"store {store.path} holds one affordance only ({classes.tolist()}); "
-                         "an eraser needs at least two")
-    train, test = make_splits(store.index, config.seeds, "phrase", classes)
+        raise ValueError(f"store {store.path} holds one {label_column(store.index)} only "
+                         f"({classes.tolist()}); an eraser needs at least two")
+    train, test = make_splits(store.index, config.seeds, "phrase", classes,
+                              config.held_out_groups)
     y = np.searchsorted(classes, ids)
     keys, row_key = _row_keys(store, config.condition)
     pairs = [interchange_pairs(store.index, test[i], y, seed)

@@ -71,6 +71,7 @@ from probing.causality.outputs import (
 )
 from probing.causality.plan import Plan, plan_run
 from probing.causality.session import open_session, store_probes
+from probing.layer_sweep import class_record
 from probing.models import LoadedModel
 from probing.store import file_record
 
@@ -220,6 +221,7 @@ def _finish(plan: Plan, folder: Path) -> CausalResult:
                "record_sha256": store.digest, "condition": plan.config.condition},
         model=session.get("model", {}), vocab=session.get("vocab", {}), layers=plan.layers,
         seeds=list(plan.config.seeds), classes=[int(c) for c in plan.classes],
+        **class_record(store.index),
         split_sizes={str(seed): {"train": int(plan.train[i].sum()),
                                  "test": int(plan.test[i].sum())}
                      for i, seed in enumerate(plan.config.seeds)},

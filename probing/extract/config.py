@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from affprobe.config import check_numbers, device_option, dtype_option, option
+from affprobe.config import argument_type, check_numbers, device_option, dtype_option, option
 from affprobe.device import check_device, check_dtype
 from probing.families import VISION_KINDS, default_conditions, default_pool
 from probing.flags import MODEL_METAVAR, parse_conditions, parse_image_transform
@@ -28,6 +28,7 @@ from probing.models import REGISTRY
 from probing.samples import CONDITIONS, OPTIONAL_CONDITIONS, check_condition, condition_has_image
 from probing.transforms import CHOICES_TEXT, check_image_transform
 from probing.vocab import POOLS, at_least, check_pool
+from prompts.splits import HELD_OUT_GROUPS, check_split_kind
 
 
 @dataclass
@@ -49,6 +50,26 @@ class ExtractConfig:
         None, parse=parse_conditions, metavar="LIST",
         help=f"comma-separated, of {', '.join(CONDITIONS + OPTIONAL_CONDITIONS)} (default: "
         f"{','.join(CONDITIONS)}; instruction_only for a text-only model)",
+    )
+    concepts: str | None = option(
+        None, metavar="FILE",
+        help="a concept set (.csv or .jsonl: instruction, label, group, image or object; "
+        "prompts.concepts); default: the paper's affordance set",
+    )
+    lexicon: str | None = option(
+        None, metavar="FILE",
+        help="refuse instructions holding a word of any label's list in FILE (lines 'label: "
+        "word word ...'), in any inflection",
+    )
+    split: str = option(
+        "phrase", parse=argument_type(check_split_kind), metavar="KIND",
+        help="the split the concept set is checked for before the model loads (phrase, "
+        "column:NAME or instance; probe sweep chooses the one it fits on)",
+    )
+    held_out_groups: int = option(
+        HELD_OUT_GROUPS, metavar="K", interval="[1, inf)",
+        help="groups the phrase split holds out of each (object, label); the paper's 3 of each "
+        "pair's 10 phrasings",
     )
     images: str | None = option(
         None, metavar="DIR", help="a UMD-layout folder (default: the embedded synthetic set)"

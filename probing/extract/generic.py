@@ -1,15 +1,19 @@
 """The generic engine: pooled states of every layer for any supported Hugging Face model.
 
-What every model allows, without its internals: each unique input is computed once (the sample
-protocol dedupes them, so ``image_only`` runs once per image and ``instruction_only`` once per
-instruction), and the inputs of one image (or a batch of text-only inputs) run as one batch, one
-forward pass with ``output_hidden_states=True`` (the Hugging Face ``hidden_states`` convention:
-0 = the token embeddings, i = output of decoder layer i, the last after the final norm where the
-model has one) and the language-model head on the last position only.
+Each unique input is computed once (the sample protocol dedupes them, so ``image_only`` runs
+once per image and ``instruction_only`` once per instruction), with ``output_hidden_states=True``
+(the Hugging Face ``hidden_states`` convention: 0 = the token embeddings, i = output of decoder
+layer i, the last after the final norm where the model has one) and the language-model head on
+the last position only. Each input is written in the model's prompt format
+(:mod:`probing.extract.formats`) and encoded by its processor (or tokenizer) alone, batch 1 and
+unpadded, exactly as a per-sample forward would see it.
 
-Each input is written in the model's prompt format (:mod:`probing.extract.formats`) and encoded
-by its processor (or tokenizer) alone, batch 1 and unpadded, exactly as a per-sample forward
-would see it; the batch is then assembled here:
+Where the model's prompt prefix attends causally (:func:`probing.extract.prefix.shares_prefix`),
+the inputs of a unit share the tokens they start with (:meth:`GenericEngine.shared`): the image's
+vision tower and prompt prefix run once, their suffixes in batches on its cache
+(:class:`probing.extract.prefix.PrefixSharing`). Every other input, of every other model, runs
+whole: the inputs of one image (or a batch of text-only inputs) as one batch, one forward pass
+assembled here:
 
 * sequence fields (``input_ids``, ``attention_mask``, ``token_type_ids``, ``mm_token_type_ids``)
   are padded on the left for a decoder (so the last prompt token is the last column) and on the
@@ -42,14 +46,20 @@ import numpy as np
 
 from affprobe.images import open_rgb
 from probing.extract.formats import prompt_format
+from probing.extract.prefix import (
+    SEQUENCE_FIELDS,
+    PrefixSharing,
+    SharedPrefix,
+    image_token_id,
+    remembered_image,
+    shared_length,
+    shares_prefix,
+)
 from probing.extract.protocol import EngineBase, Unit
 from probing.models import LoadedModel
-from probing.samples import InputKey
+from probing.samples import INSTRUCTION_PLACEHOLDER, InputKey
 from probing.transforms import ImageTransform, apply_image_transform
 
-#: Fields padded along the sequence; every other processor output is concatenated.
-SEQUENCE_FIELDS: tuple[str, ...] = ("input_ids", "attention_mask", "token_type_ids",
-                                    "mm_token_type_ids")
 #: The first position id of model types that do not count from 0.
 FIRST_POSITION: dict[str, int] = {"paligemma": 1}
 _DROPPED = ("labels",)
@@ -79,6 +89,10 @@ class GenericEngine(EngineBase):
         pad = tokenizer.pad_token_id
         self.pad_id = int(pad if pad is not None else tokenizer.eos_token_id or 0)
         self._image: tuple[str, Any] = ("", None)
+        self.sharing = (PrefixSharing(loaded, pool, self.accepts, self.first_position, self.pad_id)
+                        if shares_prefix(loaded, self.accepts) else None)
+        self.image_token = image_token_id(model.config)
+        self._text_prefixes: dict[int, SharedPrefix] = {}
 
     def prompt(self, key: InputKey) -> str:
         text = self.instructions[key.instruction].text if key.instruction else None
@@ -164,15 +178,70 @@ class GenericEngine(EngineBase):
         reduce = self._pool(batch["attention_mask"])
         return torch.stack([reduce(h) for h in hidden], dim=1)
 
-    def compute(self, unit: Unit, dtype: str, tick: Callable[[int], None]
-                ) -> tuple[list[InputKey], np.ndarray]:
-        """The states of one unit of work, batch by batch, as ``(keys, [n, L+1, d] array)``."""
+    def head(self, image: str | None) -> str:
+        """The text every input of a unit starts with: the ``full`` template's (with an image)
+        or the ``instruction_only`` template's text before the instruction."""
+        condition = "full" if image else "instruction_only"
+        template = self.format.render(self.loaded, condition, INSTRUCTION_PLACEHOLDER)
+        return template.split(INSTRUCTION_PLACEHOLDER)[0]
+
+    def shared(self, unit: Unit) -> tuple[SharedPrefix, dict[InputKey, Any]] | None:
+        """The prefix the inputs of ``unit`` share and each sharing input's token ids after it
+        (:mod:`probing.extract.prefix`); None when no input shares one."""
+        if self.sharing is None:
+            return None
+        text = self.head(unit.image)
+        if not text:
+            return None
+        image = self._load(unit.image) if unit.image else None
+        found = {}
+        with remembered_image(self.loaded.processor, image):
+            head = {k: v for k, v in self.format.encode(self.loaded, text, image).items()
+                    if k not in _DROPPED}
+            for key in (k for batch in unit.batches for k in batch):
+                ids = self.encode(key)
+                length = shared_length(head, ids, self.image_token)
+                if length:
+                    found[key] = (length, ids["input_ids"][0])
+        if not found:
+            return None
+        length = min(n for n, _ in found.values())
+        prefix = self._text_prefixes.get(length) if image is None else None
+        if prefix is None:
+            prefix = self.sharing.prefix(head, length)
+            if prefix is None:
+                return None
+            if image is None:
+                self._text_prefixes[length] = prefix
+        return prefix, {key: ids[length:] for key, (_, ids) in found.items()}
+
+    def _on_prefix(self, batch: Sequence[InputKey], prefix: SharedPrefix,
+                   suffixes: Mapping[InputKey, Any]) -> Any:
+        """States ``[B, L+1, d]`` of one batch: its inputs sharing the prefix on it, the others
+        in the plain batched forward."""
         import torch
 
+        rows: dict[InputKey, Any] = {}
+        on = [k for k in batch if k in suffixes]
+        off = [k for k in batch if k not in suffixes]
+        if on:
+            rows.update(zip(on, self.sharing.suffixes(prefix, [suffixes[k] for k in on]),
+                            strict=True))
+        if off:
+            rows.update(zip(off, self.states(off), strict=True))
+        return torch.stack([rows[k] for k in batch])
+
+    def compute(self, unit: Unit, dtype: str, tick: Callable[[int], None]
+                ) -> tuple[list[InputKey], np.ndarray]:
+        """The states of one unit of work, batch by batch, as ``(keys, [n, L+1, d] array)``:
+        on the unit's shared prefix where the model allows one, else whole."""
+        import torch
+
+        shared = self.shared(unit)
         keys: list[InputKey] = []
         blocks = []
         for batch in unit.batches:
-            blocks.append(self.states(batch))
+            blocks.append(self.states(batch) if shared is None else self._on_prefix(batch, *shared))
             keys += batch
             tick(len(batch))
         return keys, torch.cat(blocks).cpu().numpy().astype(dtype, copy=False)

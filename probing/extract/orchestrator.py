@@ -74,6 +74,35 @@ from probing.store import (
     write_states,
 )
 from probing.transforms import ImageTransform, resolve_image_transform
+from prompts.concepts import (
+    ConceptSet,
+    as_concept_set,
+    check_concepts,
+    load_concepts,
+    load_lexicon,
+)
+
+
+def concept_set(config: ExtractConfig, instructions: Any = None) -> ConceptSet:
+    """The concept set an extraction runs: ``instructions`` as given, else ``config.concepts``'s
+    file, else the paper's; a set read from a file (or given as one) is checked whole first
+    (:func:`prompts.concepts.check_concepts` for ``config.split``, ``config.lexicon``), so every
+    problem is one line naming its row before any model loads."""
+    if instructions is not None and config.concepts:
+        raise ValueError("give the instructions or a concept set file (--concepts), not both")
+    given = load_concepts(config.concepts) if config.concepts else instructions
+    concepts = as_concept_set(given)
+    if config.lexicon and not isinstance(given, ConceptSet):
+        raise ValueError("--lexicon checks a concept set: give one with --concepts FILE")
+    if isinstance(given, ConceptSet):
+        lexicon = load_lexicon(config.lexicon, concepts.classes) if config.lexicon else None
+        check_concepts(concepts, split=config.split, held_out=config.held_out_groups,
+                       lexicon=lexicon)
+    own = [item.row for item in concepts.items if item.image is not None]
+    if own and "mismatched" in (config.conditions or ()):
+        raise ValueError(f"{concepts.source}:{own[0]}: the mismatched condition shows another "
+                         "category's image, so it needs rows that name an object, not an image")
+    return concepts
 
 
 def extract_store(
@@ -97,7 +126,9 @@ def extract_store(
     Args:
         config: what to extract, from which model, into which store folder (``config.out``; a
             compatible partial run in it is resumed unless ``config.resume`` is False).
-        instructions: the instructions (default: the packaged 340-instruction prompt set).
+        instructions: a concept set, or instructions of the prompt set, instead of
+            ``config.concepts`` (default: the paper's 340-instruction set,
+            :func:`concept_set`).
         images: a ready ``{category: [paths]}`` mapping instead of ``config.images``.
         resolved: ``config.model`` already resolved (:func:`probing.models.resolve_model`).
         progress: show progress bars (also over building the tiny model or rendering the
@@ -108,6 +139,7 @@ def extract_store(
         The store, opened for reading.
     """
     config.validate()
+    concepts = concept_set(config, instructions)
     out = Path(config.out).expanduser().resolve()
     if resolved is None:  # fail fast, before anything is written or rendered
         resolved = resolve_model(config.model, config.checkpoint, config.allow_download,
@@ -115,9 +147,11 @@ def extract_store(
     check_checkpoint(resolved.path, config.allow_pickle, config.trust_remote_code)
     config = config.for_kind(checkpoint_kind(resolved.path, config.trust_remote_code))
     transform = resolve_image_transform(config.image_transform, resolved.spec)
-    picked = pick_image_set(config.images if images is None else images, config.per_category,
-                            progress=progress)
-    protocol = build_protocol(instructions, picked, config.conditions)
+    picked = {}
+    if any(item.image is None for item in concepts.items):
+        picked = pick_image_set(config.images if images is None else images,
+                                config.per_category, progress=progress)
+    protocol = build_protocol(concepts, picked, config.conditions)
     check_images(protocol.image_paths)
     use_cuda = uses_cuda(config.device)
     ctx = init_distributed(use_cuda)
@@ -246,7 +280,8 @@ def _finish(run: _Run) -> None:
     files = _kept_records(out, [c for c in existing if c not in todo])
     files.update(assemble(out, run.partial, run.units, run.protocol.samples, todo, shape,
                           manifest["dtype"]))
-    files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(run.protocol.samples))
+    files[INDEX_FILE] = write_index(out / INDEX_FILE, index_frame(run.protocol.samples,
+                                                                   run.protocol.concepts.name))
     mark_folder(out, PROBE_EXTRACT, run.record, world_size=run.ctx.world_size)
     manifest["conditions"] = ordered_conditions([*existing, *todo])
     manifest["templates"] = run.engine.templates(manifest["conditions"])

@@ -52,7 +52,7 @@ from probing.store import (
     write_states,
 )
 from probing.transforms import ImageTransform, canonical_record
-from prompts import prompt_set_hash
+from prompts.concepts import concept_set_hash
 
 LAYER_CONVENTION = (
     "hidden_states: 0 = token embeddings (image features scattered in), "
@@ -139,7 +139,7 @@ def store_manifest(
         "config_hash": loaded.config_hash,
         "weights_fingerprint": loaded.weights_fingerprint,
         "versions": library_versions(),
-        "prompt_set_hash": prompt_set_hash(protocol.instructions),
+        "prompt_set_hash": concept_set_hash(protocol.concepts),
         "image_set_hash": image_set_hash(protocol.image_paths),
         "conditions": list(protocol.conditions),
         "pooling": pool,

@@ -67,6 +67,13 @@ class LinearObjective:
     ``lam/2 ||W||^2`` is ``lam/2 ||sd * V[:, :d]||^2`` (``penalty``: ``lam * sd^2``, 0 on the
     bias and padding).
 
+    With ``centres`` (those ``mu``, ``[G, S, d]``) each seed's initial inverse Hessian is taken
+    on its own centred features: ``T P T^T``, with ``T`` the map from the coefficients on
+    ``x - mu`` to ``V`` (the bias absorbs ``-V[:, :d] mu``). In the first seed's coordinates
+    another seed's features are off-centre, which couples its bias with its coefficients and
+    leaves L-BFGS far from the optimum when it stops; the first seed (``mu = 0``) is unchanged.
+    (Rescaling by ``sd`` as well would turn ``P``'s principal directions.)
+
     Logits are linear in ``V``, so a line search along ``p`` needs one product (``logits(p)``)
     and the gradient one more, however many steps it tries. Logits are kept class-major,
     ``[G, S, K, N]``, where the softmax's reductions over classes vectorise. The products run
@@ -81,6 +88,7 @@ class LinearObjective:
         weight: Tensor,
         penalty: Tensor,
         basis: tuple[Tensor, Tensor] | None = None,
+        centres: Tensor | None = None,
     ):
         self.X, self.dtype = X, X.dtype
         self.weight = weight  # [S, 1, N]: 1/n_train on training rows, else 0
@@ -88,6 +96,15 @@ class LinearObjective:
         self.penalty = penalty  # [G, S, 1, D]
         self.basis, self.shrink = basis if basis is not None else (None, None)
         self._groups: Tensor | None = None
+        self.centres = None if centres is None else _centres(centres, X.shape[2])
+        self._bias = None if centres is None else centres.shape[-1]  # the bias column, d
+        # On CPU the parameters go into the products padded with zero rows to a multiple of 8:
+        # MKL's products with few columns run faster at such widths (and round alike).
+        S, K = onehot.shape[:2]
+        width = _aligned(S * K, 8)
+        self._padded = None
+        if X.device.type == "cpu" and width != S * K:
+            self._padded = torch.zeros(X.shape[0], width, X.shape[2], dtype=X.dtype)
 
     def _select(self, groups: Tensor) -> tuple[Tensor, Tensor]:
         if self._groups is None or not torch.equal(self._groups, groups):
@@ -98,25 +115,41 @@ class LinearObjective:
             self._pen = pick(self.penalty)
             if self.basis is not None:
                 self._basis, self._shrink = pick(self.basis), pick(self.shrink)
+            if self.centres is not None:
+                self._centres = pick(self.centres)
         return self._X, self._pen
 
     def precondition(self, v: Tensor, groups: Tensor) -> Tensor:
-        """``P v`` with ``P = I + B diag(shrink) B^T`` on every class's coefficients (``B``: the
-        layer's leading principal directions), or ``v`` without a basis."""
-        if self.basis is None:
+        """``T P T^T v`` with ``P = I + B diag(shrink) B^T`` on every class's coefficients
+        (``B``: the layer's leading principal directions; ``P = I`` without a basis) and ``T``
+        each seed's centring (identity without ``centres``)."""
+        if self.basis is None and self.centres is None:
             return v
         self._select(groups)
-        B, shrink = self._basis, self._shrink
-        V = v.view(v.shape[0], -1, B.shape[1])
-        correction = torch.bmm(torch.bmm(V, B).mul_(shrink[:, None]), B.mT)
-        return correction.add_(V).view_as(v)
+        G, S = v.shape[:2]
+        V = v.view(G, S, -1, self.X.shape[2])
+        if self.centres is not None:  # T^T v: the bias component moves onto the coefficients
+            mu, bias = self._centres, self._bias
+            V = V - mu * V[..., bias : bias + 1]
+        if self.basis is not None:
+            B, shrink = self._basis, self._shrink
+            V = V.view(G, -1, B.shape[1])
+            V = torch.bmm(torch.bmm(V, B).mul_(shrink[:, None]), B.mT).add_(V).view_as(v)
+        if self.centres is not None:  # T u: the coefficients shift the bias (V is a new tensor)
+            V = V.view(G, S, -1, self.X.shape[2])
+            V[..., bias] -= (V * mu).sum(-1)
+        return V.reshape_as(v)
 
     def logits(self, theta: Tensor, groups: Tensor) -> Tensor:
         """``theta`` ``[G, S, K * D]`` -> logits ``[G, S, K, N]`` (float32)."""
         X, _ = self._select(groups)
         G, N, D = X.shape
         S, K = self.target.shape[:2]
-        z = torch.bmm(X, theta.view(G, S * K, D).to(self.dtype).mT)  # [G, N, S * K]
+        V = theta.view(G, S * K, D)
+        if self._padded is not None:
+            V = self._padded[:G]
+            V[:, : S * K].copy_(theta.view(G, S * K, D))
+        z = torch.bmm(X, V.to(self.dtype).mT)[..., : S * K]  # [G, N, S * K]
         return torch.empty(G, S * K, N, device=z.device).copy_(z.mT).view(G, S, K, N)
 
     def cross_entropy(self, z: Tensor) -> Tensor:
@@ -155,6 +188,14 @@ class LinearObjective:
         residual = (prob * self.weight).sub_(self.target)
         grad = torch.bmm(residual.view(G, S * K, N).to(self.dtype), X)
         return grad.float().view(G, S, K * D), prob
+
+
+def _centres(mu: Tensor, width: int) -> Tensor:
+    """``mu`` ``[G, S, d]`` as ``[G, S, 1, width]``, 0 on the bias and padding columns."""
+    G, S, d = mu.shape
+    out = torch.zeros(G, S, 1, width, device=mu.device)
+    out[..., 0, :d] = mu
+    return out
 
 
 def bf16_is_fast(device: torch.device) -> bool:
@@ -299,13 +340,13 @@ def fit_linear_stack(
         theta = torch.zeros(G, S, K * D, device=device)
         if Xb is not None:
             basis = _principal_basis(Xb, float(lam.min()))
-            rough = LinearObjective(Xb, onehot, weight, penalty, basis)
+            rough = LinearObjective(Xb, onehot, weight, penalty, basis, mu)
             theta, _, n_iter[part], _ = batched_lbfgs(
                 rough, theta, max_iter=max_iter, gtol=tol, exact=False
             )
         else:
             basis = _principal_basis(Xp, float(lam.min()))
-        objective = LinearObjective(Xp, onehot, weight, penalty, basis)
+        objective = LinearObjective(Xp, onehot, weight, penalty, basis, mu)
         theta, z, polish, converged[part] = batched_lbfgs(
             objective, theta, max_iter=max_iter, gtol=tol
         )

@@ -1,9 +1,11 @@
 """The MLP probe: one ReLU layer per (layer, seed), all trained together by Adam.
 
-Each problem follows ``MLPClassifier(hidden_layer_sizes=(512,))``: its loss, Glorot-uniform
-initialisation, Adam with its bias correction, batches of 200 and its stopping rule. All
-(layer, seed) problems of a chunk of layers form one batched computation; a stopped problem is
-frozen, and a layer whose seeds have all stopped leaves the batch
+Each problem follows ``MLPClassifier(hidden_layer_sizes=(512,), random_state=seed)``: its loss,
+Glorot-uniform initialisation, Adam with its bias correction, batches of 200 and its stopping
+rule, and (for more than 2 classes) its random draws: the initial weights and the batch order
+come from ``RandomState(seed)`` as ``MLPClassifier`` draws them, so a probe is that estimator's
+fit up to rounding. All (layer, seed) problems of a chunk of layers form one batched computation;
+a stopped problem is frozen, and a layer whose seeds have all stopped leaves the batch
 (:class:`probing.probes.batching.ActiveGroups`).
 
 Example:
@@ -65,29 +67,47 @@ class MLPStack:
         return self.decision_function(X).argmax(-1)
 
 
-def _glorot(rng: np.random.Generator, fan_in: int, fan_out: int) -> tuple[np.ndarray, np.ndarray]:
+def _glorot(rng: np.random.RandomState, fan_in: int,
+            fan_out: int) -> tuple[np.ndarray, np.ndarray]:
     bound = np.sqrt(6.0 / (fan_in + fan_out))  # MLPClassifier's init for ReLU nets
     weight = rng.uniform(-bound, bound, (fan_in, fan_out)).astype(np.float32)
     return weight, rng.uniform(-bound, bound, fan_out).astype(np.float32)
 
 
+class _Shuffler:
+    """One seed's batch order, as ``MLPClassifier`` shuffles: each epoch its ``RandomState``
+    (past the initial weights' draws) permutes the previous epoch's order of the training rows
+    (``sklearn.utils.shuffle`` of the sample indices)."""
+
+    def __init__(self, random_state: np.random.RandomState, rows: np.ndarray):
+        self.random_state, self.rows = random_state, rows
+        self.order = np.arange(len(rows))
+
+    def epoch(self) -> np.ndarray:
+        """The training rows in the next epoch's order."""
+        permutation = np.arange(len(self.rows))
+        self.random_state.shuffle(permutation)
+        self.order = self.order[permutation]
+        return self.rows[self.order]
+
+
 def _epoch_batches(
-    rows: Sequence[np.ndarray], rngs: Sequence[np.random.Generator], batch_size: int
+    shufflers: Sequence[_Shuffler], batch_size: int
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """One epoch's batches: row indices ``[S, B]`` and row validity ``[S, B]`` per batch.
 
-    Like ``MLPClassifier``: each seed shuffles its own training rows with its own generator and
+    Like ``MLPClassifier``: each seed shuffles its own training rows (:class:`_Shuffler`) and
     cuts them into consecutive batches of ``batch_size`` (the last one shorter). A seed with fewer
     rows has invalid (padding) rows, or no valid row at all, in the last batches.
     """
-    order = [rng.permutation(r) for r, rng in zip(rows, rngs, strict=True)]
-    longest = max(len(r) for r in rows)
+    order = [shuffler.epoch() for shuffler in shufflers]
+    longest = max(len(o) for o in order)
     batches = []
     for start in range(0, longest, batch_size):
         parts = [o[start : start + batch_size] for o in order]
         width = max(len(p) for p in parts)
-        idx = np.zeros((len(rows), width), dtype=np.int64)
-        valid = np.zeros((len(rows), width), dtype=bool)
+        idx = np.zeros((len(order), width), dtype=np.int64)
+        valid = np.zeros((len(order), width), dtype=bool)
         for s, part in enumerate(parts):
             idx[s, : len(part)], valid[s, : len(part)] = part, True
         batches.append((idx, valid))
@@ -120,14 +140,16 @@ def fit_mlp_stack(
     correction) with learning rate ``lr`` on batches of ``batch_size``, and it stops once its
     epoch training loss has not improved by ``tol`` for more than ``n_iter_no_change`` epochs, or
     after ``max_epochs`` (all of them ``settings``'s, default ``MLPSettings()``). Stopped
-    problems are frozen; a layer whose seeds have all stopped leaves the batch. Initialisation
-    depends on (seed, layer id) only and the batch order on the seed only, so a layer's probe does
-    not depend on which other layers are trained with it (or on ``layers_per_chunk``).
+    problems are frozen; a layer whose seeds have all stopped leaves the batch. The initial
+    weights and the batch order are ``MLPClassifier(random_state=seed)``'s (the same for every
+    layer), so a layer's probe does not depend on which other layers are trained with it (or on
+    ``layers_per_chunk``), and with more than 2 classes it is that estimator's fit on the
+    training rows in index order, up to rounding.
 
     Args:
         X, y, train, n_classes: as in ``fit_linear_stack``.
         seeds: one seed per row of ``train``.
-        layer_ids: one id per layer of ``X`` (the hidden-state index), used for seeding.
+        layer_ids: one id per layer of ``X`` (the hidden-state index), shown by the progress bar.
         layers_per_chunk: layers trained together; None = all on a GPU, on CPU as many as fit
             ``CPU_MLP_CHUNK_BYTES``.
         progress: show an epoch progress bar.
@@ -183,17 +205,16 @@ class _MLPTrainer:
         S, K, H = len(self.seeds), self.n_classes, settings.hidden
         device = Xp.device
         y, alpha, lr, tol = self.y, settings.alpha, settings.lr, settings.tol
-        # One generator per (seed, layer id) draws that probe's first then second layer.
-        init_rngs = [np.random.default_rng([s, 0, lay]) for lay in layer_ids for s in self.seeds]
+        # MLPClassifier's draws: RandomState(seed) gives the first layer's weights and biases,
+        # the second's, then each epoch's shuffle; the same for every layer.
+        random_states = [np.random.RandomState(seed) for seed in self.seeds]
+        drawn = [_glorot(rs, d, H) + _glorot(rs, H, K) for rs in random_states]
 
-        def init(fan_in: int, fan_out: int) -> list[Tensor]:
-            ws, bs = zip(*(_glorot(rng, fan_in, fan_out) for rng in init_rngs), strict=True)
-            return [
-                torch.from_numpy(np.stack(ws)).reshape(L, S, fan_in, fan_out).to(device),
-                torch.from_numpy(np.stack(bs)).reshape(L, S, fan_out).to(device),
-            ]
+        def per_problem(i: int) -> Tensor:
+            t = torch.from_numpy(np.stack([draws[i] for draws in drawn])).to(device)
+            return t[None].expand(L, *t.shape).contiguous()
 
-        params = init(d, H) + init(H, K)  # w1, b1, w2, b2, each [L, S, ...]
+        params = [per_problem(i) for i in range(4)]  # w1, b1, w2, b2, each [L, S, ...]
         final = [p.clone() for p in params]
         epochs_run = torch.zeros(L, S, dtype=torch.long, device=device)
         moments = [torch.zeros_like(p) for p in params for _ in range(2)]
@@ -203,8 +224,8 @@ class _MLPTrainer:
         active = torch.ones(L, S, dtype=torch.bool, device=device)
         batch = ActiveGroups(L, device)
         rows = [np.flatnonzero(m) for m in self.train.cpu().numpy()]
+        shufflers = [_Shuffler(rs, r) for rs, r in zip(random_states, rows, strict=True)]
         n_train = self.train.sum(1).to(torch.float64)
-        shuffle_rngs = [np.random.default_rng([seed, 1]) for seed in self.seeds]
         seed_axis = torch.arange(S, device=device)[:, None]
         beta1, beta2, eps = 0.9, 0.999, 1e-8
 
@@ -223,7 +244,7 @@ class _MLPTrainer:
             G = len(batch)
             epochs_run[batch.ids] += active.long()
             epoch_loss = torch.zeros(G, S, dtype=torch.float64, device=device)
-            for idx_np, valid_np in _epoch_batches(rows, shuffle_rngs, settings.batch_size):
+            for idx_np, valid_np in _epoch_batches(shufflers, settings.batch_size):
                 idx = torch.from_numpy(idx_np).to(device)
                 valid = torch.from_numpy(valid_np).to(device).float()
                 n_valid = valid.sum(1).clamp_min(1.0)  # [S]

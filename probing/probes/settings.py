@@ -34,7 +34,7 @@ class LinearSettings:
         1.0, flag="c", metavar="C", help="inverse L2 strength, as LogisticRegression's C"
     )
     tol: float = option(
-        1e-4, metavar="TOL", help="a problem stops when its max |gradient| is below this",
+        3e-5, metavar="TOL", help="a problem stops when its max |gradient| is below this",
         interval="(0, inf)",
     )
     max_iter: int = option(1000, metavar="N", help="L-BFGS iterations at most (per phase)",

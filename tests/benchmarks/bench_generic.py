@@ -10,13 +10,17 @@ the imports and builds the image set before either is timed):
   ``tokenize=True``; PaliGemma's processor call; a text-only model's tokenizer) and one unbatched
   forward with ``output_hidden_states=True``, keeping the last token of every layer;
 * generic: :func:`probing.extract.extract_store` (the generic engine; each unique input once,
-  batches of ``--batch-size`` with left padding), store written to disk.
+  batches of ``--batch-size``; where the model's prefix is causal, each image's vision tower and
+  prompt prefix once with its suffixes batched on the cache, else left-padded whole prompts),
+  store written to disk.
 
 Samples: ``--instructions`` instructions spread evenly over the prompt set x ``--per-category``
 synthetic images per category; conditions full, instruction_only and image_only for a
 vision-language model, instruction_only for a text-only one. Printed, and recorded in
-``docs/benchmarks.md`` (section ``extract-generic``): both wall times per family, the ratio, and
-the largest relative difference ``max |generic - naive| / max |naive|`` over (sample, layer).
+``docs/benchmarks.md`` (section ``extract-generic``): whether the family runs on a shared
+prefix (and why not), both wall times per family, their ratio and that of the process's CPU
+times, the largest relative difference ``max |generic - naive| / max |naive|`` over (sample,
+layer), and the machine's load average before the run (it may be shared).
 
 Usage:
     python tests/benchmarks/bench_generic.py [--per-category 1] [--instructions 340]
@@ -29,6 +33,7 @@ import argparse
 import dataclasses
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 VISION_CONDITIONS = ("full", "instruction_only", "image_only")
@@ -101,6 +106,31 @@ def naive(model_dir: Path, samples: list, conditions: tuple[str, ...]) -> dict:
     return states
 
 
+def timed(run):
+    """``(run(), wall seconds, CPU seconds of this process)``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = run()
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def sharing(model_dir: Path) -> str:
+    """Whether the generic engine runs ``model_dir``'s inputs on a shared prefix, or why not."""
+    from probing.extract.generic import GenericEngine
+    from probing.extract.prefix import BIDIRECTIONAL_PREFIX
+    from probing.models import load_model
+    from probing.transforms import PRESETS
+
+    loaded = load_model(str(model_dir), dtype="float32", device="cpu")
+    engine = GenericEngine(loaded, "last", {}, PRESETS["native"])
+    if engine.sharing is not None:
+        return "yes" if engine.head(None) else "no: no template around the instruction"
+    if loaded.kind == "encoder":
+        return "no: an encoder attends both ways"
+    if loaded.model.config.model_type in BIDIRECTIONAL_PREFIX:
+        return "no: its prefix-LM attends both ways"
+    return "no"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--per-category", type=int, default=1)
@@ -110,6 +140,8 @@ def main() -> None:
     parser.add_argument("--families", help="comma-separated (default: every family)")
     parser.add_argument("--work", help="folder for the stores (default: a temporary one)")
     args = parser.parse_args()
+
+    import os
 
     import numpy as np
     import torch
@@ -129,6 +161,8 @@ def main() -> None:
     picked = np.linspace(0, len(everything) - 1, min(args.instructions, len(everything)))
     instructions = [everything[int(round(k))] for k in picked]
     spec = bench_family_spec()
+    load = os.getloadavg()[0]
+    print(f"load average (1 min) before the run: {load:.2f}", flush=True)
     print(f"{len(instructions)} instructions x {args.per_category} image(s) per category; "
           f"batch size {args.batch_size}; {args.threads} CPU thread(s)", flush=True)
     rows = []
@@ -141,23 +175,23 @@ def main() -> None:
         warm = extract_store(dataclasses.replace(config, out=str(work / f"{family}-warm")),
                              instructions=instructions[:2], progress=False)
         naive(model, [(warm.index["instruction"][0], warm.index["image_path"][0])], conditions)
-        start = time.perf_counter()
-        store = extract_store(config, instructions=instructions, progress=False)
-        wall_generic = time.perf_counter() - start
+        store, wall_generic, cpu_generic = timed(
+            partial(extract_store, config, instructions=instructions, progress=False))
         samples = list(zip(store.index["instruction"], store.index["image_path"], strict=True))
-        start = time.perf_counter()
-        reference = naive(model, samples, conditions)
-        wall_naive = time.perf_counter() - start
+        reference, wall_naive, cpu_naive = timed(partial(naive, model, samples, conditions))
         worst = 0.0
         for condition in conditions:
             ours, theirs = store.states(condition), reference[condition]
             scale = np.abs(theirs).max(-1)
             worst = max(worst, float((np.abs(ours - theirs).max(-1) / scale).max()))
         ratio = wall_naive / wall_generic
-        rows.append((family, store.manifest["prompt_format"], len(store.index), wall_generic,
-                     wall_naive, ratio, worst))
+        shared = sharing(model)
+        rows.append((family, store.manifest["prompt_format"], shared, len(store.index),
+                     wall_generic, wall_naive, ratio, cpu_naive / cpu_generic, worst))
         print(f"{family:>10}: generic {wall_generic:7.1f} s, naive {wall_naive:7.1f} s, "
-              f"{ratio:.2f}x, max relative difference {worst:.2e}", flush=True)
+              f"{ratio:.2f}x (CPU time {cpu_generic:.1f} s vs {cpu_naive:.1f} s, "
+              f"{cpu_naive / cpu_generic:.2f}x), max relative difference {worst:.2e}; shared "
+              f"prefix: {shared}", flush=True)
         del store, reference
     body = "\n".join([
         f"Random checkpoints of each family ({spec.num_layers} layers, hidden "
@@ -166,16 +200,20 @@ def main() -> None:
         f"instructions x {args.per_category} image(s) per category; conditions "
         f"{', '.join(VISION_CONDITIONS)} (text-only models: instruction_only); batch size "
         f"{args.batch_size}; {args.threads} CPU thread(s) on both sides, in one process (model "
-        "loading included, imports excluded).",
+        f"loading included, imports excluded); 1-minute load average before the run {load:.2f} "
+        f"on {os.cpu_count()} cores (the machine is shared).",
         "",
-        "| family | prompt format | samples per condition | generic | naive | ratio | "
-        "max rel. difference |",
-        "|---|---|---:|---:|---:|---:|---:|",
-        *(f"| {f} | `{fmt}` | {n} | {g:.1f} s | {nv:.1f} s | **{r:.2f}x** | {w:.1e} |"
-          for f, fmt, n, g, nv, r, w in rows),
+        "| family | prompt format | shared prefix | samples per condition | generic | naive | "
+        "ratio | CPU-time ratio | max rel. difference |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        *(f"| {f} | `{fmt}` | {sh} | {n} | {g:.1f} s | {nv:.1f} s | **{r:.2f}x** | {c:.2f}x | "
+          f"{w:.1e} |" for f, fmt, sh, n, g, nv, r, c, w in rows),
         "",
-        "Max relative difference: max |generic - naive| / max |naive| per sample and layer, "
-        "over every condition.",
+        "Generic, naive: wall times; ratio: naive / generic; CPU-time ratio: the same of the "
+        "process's CPU time (less moved by other work on a shared machine). Shared prefix: "
+        "whether the generic engine runs each image's vision tower and prompt prefix once, the "
+        "instructions batched on its cache (docs/probing.md). Max relative difference: "
+        "max |generic - naive| / max |naive| per sample and layer, over every condition.",
     ])
     record("extract-generic", "Generic extraction path vs the naive per-sample loop", body)
 

@@ -1,10 +1,12 @@
 """Probes against scikit-learn: same objective, same solutions, same accuracies; estimator API."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
 from sklearn.base import clone
-from sklearn.exceptions import NotFittedError
+from sklearn.exceptions import ConvergenceWarning, NotFittedError
 from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import cross_val_score
 from sklearn.neural_network import MLPClassifier
@@ -149,6 +151,27 @@ def test_preconditioner_keeps_the_optimum_and_saves_iterations(monkeypatch):
     assert with_basis.n_iter.sum() <= 0.75 * plain.n_iter.sum(), (with_basis.n_iter, plain.n_iter)
 
 
+def test_a_later_seed_stops_as_near_the_optimum_as_the_first():
+    """The solver works in the first seed's coordinates; a seed whose training rows are
+    off-centre there (rows picked by a feature correlated with the leading directions) must
+    still stop about as close to its optimum as when it is the first seed. Without each seed's
+    centring in the preconditioner it stops about 3x further away (deterministic on CPU)."""
+    X, y = anisotropic()
+    A = np.random.default_rng(1).random(len(y)) < 0.7
+    B = X[:, 3] > np.quantile(X[:, 3], 0.3)
+    Xt, yt = torch.from_numpy(X).float()[None], torch.from_numpy(y)
+
+    def fit(masks, tol):
+        train = torch.from_numpy(np.stack(masks))
+        return fit_linear_stack(Xt, yt, train, 4, LinearSettings(tol=tol, bf16_warmup=False))
+
+    optimum = fit([B], 1e-9).coef[0, 0]
+    for tol in (1e-3, 1e-4):
+        first = (fit([B, A], tol).coef[0, 0] - optimum).abs().max()
+        later = (fit([A, B], tol).coef[0, 1] - optimum).abs().max()
+        assert later <= 1.5 * first, (tol, float(first), float(later))
+
+
 def test_principal_basis_spans_the_leading_singular_vectors():
     """Against a full SVD (numpy) on a matrix with a spectral gap after the 32nd value."""
     rng = np.random.default_rng(3)
@@ -250,7 +273,27 @@ def test_mlp_matches_mlpclassifier_accuracy():
     assert 100 * np.mean(gaps) <= 1.5, gaps
 
 
-def test_mlp_stack_seeding_is_per_layer_and_seed():
+def test_mlp_probe_is_mlpclassifiers_fit_up_to_rounding():
+    """MLPClassifier(random_state=seed)'s random draws (initial weights, then each epoch's batch
+    order): after 20 epochs every weight agrees to 1e-3 of the largest (float32 against float32
+    rounding, MKL against OpenBLAS), the epochs and the test predictions are the same. Other
+    draws would give unrelated weights."""
+    X, y = planted(n=700, d=16, k=5, strength=0.4, seed=1)
+    Xs = StandardScaler().fit(X[:500]).transform(X).astype(np.float32)
+    for rs in (0, 1):
+        ours = MLPProbe(hidden=64, max_epochs=20, random_state=rs).fit(X[:500], y[:500])
+        with threadpool_limits(1), warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            sk = MLPClassifier(hidden_layer_sizes=(64,), max_iter=20, random_state=rs).fit(
+                Xs[:500], y[:500]
+            )
+        assert ours.n_iter_ == sk.n_iter_ == 20
+        for a, b in zip(ours.coefs_ + ours.intercepts_, sk.coefs_ + sk.intercepts_, strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-3 * np.abs(b).max())
+        assert (ours.predict(X[500:]) == sk.predict(Xs[500:])).mean() >= 0.99
+
+
+def test_an_mlp_layer_is_the_same_alone_or_in_a_stack_and_seeds_differ():
     """A layer's probe is the same whether trained alone or next to other layers; seeds differ."""
     X, y = planted(n=300, d=8)
     X2 = np.stack([X, planted(n=300, d=8, seed=5)[0]])

@@ -349,7 +349,7 @@ def test_a_router_redo_on_a_damaged_store_leaves_the_router_folder_as_it_was(
     (["--probes", "mlp", "--mlp-alpha", "-1"],
      r"--mlp-alpha: expected a number in \[0, inf\), got -1.0"),
     (["--linear-tol", "0"], r"--linear-tol: expected a number in \(0, inf\), got 0.0"),
-    (["--seeds", "41,-1"], r"--seeds: expected a number in \[0, inf\), got -1"),
+    (["--seeds", "41,-1"], r"--seeds: expected a number in \[0, 4294967295\], got -1"),
     (["--permutations", "-5"], r"--permutations: expected a number in \[0, inf\), got -5"),
     (["--probes", "mlp", "--mlp-patience", "0"],
      r"--mlp-patience: expected a number in \[1, inf\), got 0"),
@@ -366,7 +366,7 @@ def test_a_bad_number_for_a_sweep_is_one_line_naming_the_flag(store, tmp_path, c
 @pytest.mark.parametrize(("flags", "message"), [
     (["--linear-c", "nan"], "--linear-c: expected a finite number, got nan"),
     (["--probe", "mlp", "--mlp-lr", "nan"], "--mlp-lr: expected a finite number, got nan"),
-    (["--seed", "-1"], r"--seed: expected a number in \[0, inf\), got -1"),
+    (["--seed", "-1"], r"--seed: expected a number in \[0, 4294967295\], got -1"),
     (["--layer", "best", "--validation-seeds", "1,-2"],
      r"--validation-seeds: expected a number in \[0, inf\)"),
 ])

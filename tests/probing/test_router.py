@@ -81,13 +81,19 @@ def test_a_router_set_by_hand_routes_exactly_as_set(tmp_path):
     routed = [np.flatnonzero(perm == j)[0] for j in range(K)]
     assert router.predict(states).tolist() == [router.class_ids[k] for k in routed]
 
+    def routed_ids(r: Router) -> list[int]:
+        return [r.class_ids[k] for k in routed]
+
     again = load_router(save_router(router, tmp_path / "hand"))
     assert np.array_equal(again.predict_proba(states), router.predict_proba(states))
     assert json.loads((tmp_path / "hand" / "run.json").read_text())["kind"] == "probe router"
     with pytest.raises(ValueError, match=r"intercept has shape \(6,\); expected \(7,\)"):
         dataclasses.replace(router, weights={"coef": W, "intercept": np.zeros(K - 1)})
-    with pytest.raises(ValueError, match="class 'cut' with id 1 is not an affordance"):
+    with pytest.raises(ValueError, match=r"class names .* or ids .* repeat"):
         dataclasses.replace(router, classes=("cut", *AFFORDANCES[1:]))
+    assert router.routes_affordances
+    own = dataclasses.replace(router, classes=tuple(f"scene {k}" for k in range(K)))
+    assert not own.routes_affordances and own.predict(states).tolist() == routed_ids(router)
 
 
 def test_a_saved_router_reproduces_the_fit_and_its_accuracy_is_sklearns(tmp_path, planted_a):
