@@ -247,8 +247,8 @@ def index_frame(samples: Sequence[Sample], concept: str = "affordance") -> pd.Da
     ``mismatched_image_path``: on the paper's set exactly :data:`probing.store.INDEX_COLUMNS`.
     """
     items = [s.instruction for s in samples]
-    class_ids = ConceptSet(concept, tuple(items)).class_ids
-    groups = any(item.group is not None for item in items)
+    concepts = ConceptSet(concept, tuple(items))
+    class_ids, groups = concepts.class_ids, concepts.has_groups
     rows = []
     for s in samples:
         item = s.instruction

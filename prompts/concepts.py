@@ -135,13 +135,6 @@ class ConceptSet:
     def has_groups(self) -> bool:
         return any(item.group is not None for item in self.items)
 
-    def class_counts(self) -> dict[str, int]:
-        """Rows per class, in id order."""
-        counts = {label: 0 for label in self.classes}
-        for item in self.items:
-            counts[item.label] += 1
-        return counts
-
 
 def concept_name(path: str | os.PathLike[str]) -> str:
     """The concept's name from its file: the stem, lower-cased, other characters as ``_``."""
@@ -183,7 +176,7 @@ def _text(record: Mapping[str, Any], key: str) -> str:
     return "" if value is None else str(value).strip()
 
 
-def _item(path: Path, line: int, record: dict[str, Any], name: str,
+def _item(path: Path, line: int, record: dict[str, Any],
           ids: dict[str, str]) -> tuple[ConceptItem | None, list[str]]:
     where = f"{path}:{line}"
     errors = [f"{where}: {key!r} is empty; every row needs an instruction and a label"
@@ -245,7 +238,7 @@ def load_concepts(path: str | os.PathLike[str]) -> ConceptSet:
         raise ConceptSetError(errors)
     items, ids = [], {}
     for line, record in records:
-        item, problems = _item(path, line, record, name, ids)
+        item, problems = _item(path, line, record, ids)
         errors += problems
         if item is not None:
             items.append(item)
@@ -420,6 +413,9 @@ def check_concepts(concepts: ConceptSet, **kwargs: Any) -> ConceptSet:
 def derived_rows(name: str) -> list[dict[str, Any]]:
     """The rows of a shipped concept set, derived from the shipped prompt set: ``affordance``
     (the paper's label) or ``named_object`` (the object category the instruction is about)."""
+    if name not in SHIPPED:
+        raise ValueError(f"unknown shipped concept set {name!r}; expected one of "
+                         f"{', '.join(SHIPPED)}")
     rows = []
     for ins in load_instructions():
         label = ins.affordance if name == "affordance" else ins.object
@@ -427,9 +423,6 @@ def derived_rows(name: str) -> list[dict[str, Any]]:
         if name != "affordance":
             row["affordance"] = ins.affordance
         rows.append({**row, "phrasing": ins.phrasing})
-    if name not in SHIPPED:
-        raise ValueError(f"unknown shipped concept set {name!r}; expected one of "
-                         f"{', '.join(SHIPPED)}")
     return rows
 
 
